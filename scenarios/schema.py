@@ -1,0 +1,198 @@
+"""Validated schema of scenario and suite files (TOML).
+
+Every error names the file, the field and what is allowed, in one line.
+"""
+
+from __future__ import annotations
+
+import tomllib
+from pathlib import Path
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+
+from sim.types import Weather, WeatherKind
+
+WeatherName = Literal["clear", "cloudy", "rain", "fog", "night"]
+BackendName = Literal["highway", "sumo"]
+
+
+class ScenarioFileError(ValueError):
+    """A scenario, suite or sweep file that cannot be used. The message is one line."""
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class WeatherSpec(_Strict):
+    kind: WeatherName = "clear"
+    intensity: float = Field(0.0, ge=0.0, le=1.0)
+    secondary: WeatherName | None = None
+    secondary_intensity: float = Field(0.0, ge=0.0, le=1.0)
+
+    def to_weather(self) -> Weather:
+        return Weather(
+            WeatherKind(self.kind),
+            self.intensity,
+            WeatherKind(self.secondary) if self.secondary else None,
+            self.secondary_intensity,
+        )
+
+
+class RoadSpec(_Strict):
+    """Road parameters; each scenario type has defaults for what is not given."""
+
+    lanes: int | None = Field(None, ge=1, le=5)
+    lane_width: float = Field(3.5, ge=2.8, le=4.5)
+    speed_limit: float | None = Field(None, ge=5.0, le=36.0, description="m/s")
+    curve_radius: float | None = Field(None, ge=40.0, le=2000.0, description="m; none: straight")
+    length: float | None = Field(None, ge=100.0, le=400.0, description="route length, m")
+
+
+class TrafficDensity(_Strict):
+    density: float = Field(0.3, ge=0.0, le=1.0, description="share of the jam density, 0..1")
+    speed_factor: float = Field(0.9, ge=0.3, le=1.3, description="target speed / speed limit")
+
+
+class ScenarioSpec(_Strict):
+    """One route with one scenario."""
+
+    route_id: str = Field(min_length=1, pattern=r"^[A-Za-z0-9_.-]+$")
+    type: str
+    name: str | None = None
+    town: str = "Synthetic"
+    backend: BackendName = "highway"
+    seed: int = Field(0, ge=0)
+    weather: WeatherSpec = WeatherSpec()
+    weather_id: str = "0"
+    road: RoadSpec = RoadSpec()
+    traffic: TrafficDensity = TrafficDensity()
+    trigger_scale: float = Field(1.0, ge=0.3, le=3.0, description="multiplies the type's trigger distances")
+    params: dict[str, float] = Field(default_factory=dict)
+
+    @field_validator("type")
+    @classmethod
+    def _known_type(cls, value: str) -> str:
+        from scenarios.library import SCENARIO_TYPES
+
+        if value not in SCENARIO_TYPES:
+            allowed = ", ".join(sorted(SCENARIO_TYPES))
+            raise ValueError(f"unknown scenario type {value!r}; allowed: {allowed}")
+        return value
+
+    @model_validator(mode="after")
+    def _check_params(self) -> ScenarioSpec:
+        from scenarios.library import SCENARIO_TYPES
+
+        allowed = SCENARIO_TYPES[self.type].params
+        for key, value in self.params.items():
+            if key not in allowed:
+                names = ", ".join(sorted(allowed)) or "none"
+                raise ValueError(f"params.{key}: not a parameter of {self.type}; allowed: {names}")
+            low, high, _ = allowed[key]
+            if not low <= value <= high:
+                raise ValueError(f"params.{key}: {value} is outside {low}..{high}")
+        return self
+
+    @property
+    def scenario_name(self) -> str:
+        return self.name or f"{self.type}_1"
+
+    def param(self, key: str) -> float:
+        from scenarios.library import SCENARIO_TYPES
+
+        return float(self.params.get(key, SCENARIO_TYPES[self.type].params[key][2]))
+
+
+class Variant(_Strict):
+    """One variant of a suite matrix: overrides applied to every type."""
+
+    suffix: str = Field(pattern=r"^[A-Za-z0-9_]+$")
+    road: RoadSpec = RoadSpec()
+    traffic: TrafficDensity = TrafficDensity()
+    trigger_scale: float = Field(1.0, ge=0.3, le=3.0)
+    weather: WeatherSpec = WeatherSpec()
+    weather_id: str = "0"
+
+
+class SuiteSpec(_Strict):
+    """A list of routes, given explicitly and/or as every type x every variant."""
+
+    name: str
+    seed: int = Field(0, ge=0)
+    routes: list[ScenarioSpec] = Field(default_factory=list)
+    types: list[str] | Literal["all"] = Field(default_factory=list)
+    variants: list[Variant] = Field(default_factory=list)
+
+    @model_validator(mode="after")
+    def _expand(self) -> SuiteSpec:
+        from scenarios.library import SCENARIO_TYPES
+
+        types = sorted(t for t, spec in SCENARIO_TYPES.items() if spec.backend == "highway") if self.types == "all" else self.types
+        routes = list(self.routes)
+        for n, t in enumerate(types):
+            for k, v in enumerate(self.variants):
+                routes.append(
+                    ScenarioSpec(
+                        route_id=f"{self.name}_{t}_{v.suffix}",
+                        type=t,
+                        seed=self.seed + 1000 * n + k,
+                        road=v.road,
+                        traffic=v.traffic,
+                        trigger_scale=v.trigger_scale,
+                        weather=v.weather,
+                        weather_id=v.weather_id,
+                    )
+                )
+        if not routes:
+            raise ValueError("routes: a suite needs at least one route (routes, or types with variants)")
+        ids = [r.route_id for r in routes]
+        duplicates = sorted({i for i in ids if ids.count(i) > 1})
+        if duplicates:
+            raise ValueError(f"routes: duplicate route_id {', '.join(duplicates)}")
+        object.__setattr__(self, "routes", routes)
+        object.__setattr__(self, "types", [])
+        object.__setattr__(self, "variants", [])
+        return self
+
+
+def _format_error(path: Path, exc: ValidationError) -> str:
+    err = exc.errors()[0]
+    loc = ".".join(str(p) for p in err["loc"]) or "(top level)"
+    msg = err["msg"].removeprefix("Value error, ")
+    if err["type"] == "extra_forbidden":
+        msg = "unknown field"
+    more = f" (and {len(exc.errors()) - 1} more)" if len(exc.errors()) > 1 else ""
+    return f"{path}: {loc}: {msg}{more}"
+
+
+def _read_toml(path: Path) -> dict:
+    try:
+        with open(path, "rb") as f:
+            return tomllib.load(f)
+    except FileNotFoundError:
+        raise ScenarioFileError(f"{path}: no such file") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ScenarioFileError(f"{path}: not valid TOML: {exc}") from None
+
+
+def load_scenario(path: str | Path) -> ScenarioSpec:
+    path = Path(path)
+    try:
+        return ScenarioSpec.model_validate(_read_toml(path))
+    except ValidationError as exc:
+        raise ScenarioFileError(_format_error(path, exc)) from None
+
+
+def load_suite(path: str | Path) -> SuiteSpec:
+    """A suite file, or a single scenario file seen as a suite of one route."""
+    path = Path(path)
+    data = _read_toml(path)
+    try:
+        if "route_id" in data:
+            spec = ScenarioSpec.model_validate(data)
+            return SuiteSpec(name=path.stem, routes=[spec])
+        return SuiteSpec.model_validate(data)
+    except ValidationError as exc:
+        raise ScenarioFileError(_format_error(path, exc)) from None

@@ -1,0 +1,82 @@
+"""Trajectory-to-control: the PID tracker Bench2Drive's learned agents (UniAD, VAD, SparseDrive) use."""
+
+from __future__ import annotations
+
+from collections import deque
+from dataclasses import dataclass
+
+import numpy as np
+
+from sim.geometry import local_to_world, world_to_local
+from sim.types import Control, EgoState
+
+
+@dataclass(frozen=True)
+class TrackerGains:
+    """Bench2Drive's PID configuration (REFERENCE.md section 3)."""
+
+    turn_kp: float = 0.75
+    turn_ki: float = 0.75
+    turn_kd: float = 0.3
+    turn_window: int = 40
+    speed_kp: float = 5.0
+    speed_ki: float = 0.5
+    speed_kd: float = 1.0
+    speed_window: int = 40
+    max_throttle: float = 0.75
+    brake_speed: float = 0.4
+    brake_ratio: float = 1.1
+    clip_delta: float = 0.25
+    aim_dist: float = 4.0
+
+
+class PID:
+    """Bench2Drive's PIDController: the integral is the mean of a sliding window of errors."""
+
+    def __init__(self, kp: float, ki: float, kd: float, window: int) -> None:
+        self.kp, self.ki, self.kd = kp, ki, kd
+        self._errors: deque[float] = deque([0.0] * window, maxlen=window)
+
+    def step(self, error: float) -> float:
+        self._errors.append(error)
+        integral = float(np.mean(self._errors))
+        derivative = self._errors[-1] - self._errors[-2]
+        return self.kp * error + self.ki * integral + self.kd * derivative
+
+
+class PIDTracker:
+    """Follows a Plan's waypoints. Stateful (PID windows): one per route."""
+
+    def __init__(self, gains: TrackerGains = TrackerGains()) -> None:
+        self.gains = gains
+        self._turn = PID(gains.turn_kp, gains.turn_ki, gains.turn_kd, gains.turn_window)
+        self._speed = PID(gains.speed_kp, gains.speed_ki, gains.speed_kd, gains.speed_window)
+
+    def track(self, waypoints: np.ndarray, ego: EgoState) -> Control:
+        """Control for ego-frame waypoints (6, 2) at 0.5 s spacing, relative to `ego` now."""
+        g = self.gains
+        pairs = len(waypoints) - 1
+        desired_speed = float(np.sum(np.linalg.norm(np.diff(waypoints, axis=0), axis=1)) * 2.0 / pairs)
+        midpoints = np.linalg.norm((waypoints[1:] + waypoints[:-1]) / 2.0, axis=1)
+        # Bench2Drive scans pairs in order and keeps the first pair's start whose midpoint is nearest aim_dist.
+        aim = waypoints[0]
+        best = 1e5
+        for i in range(pairs):
+            if abs(g.aim_dist - best) > abs(g.aim_dist - midpoints[i]):
+                aim = waypoints[i]
+                best = midpoints[i]
+        angle = np.degrees(np.arctan2(aim[1], aim[0])) / 90.0
+        steer = float(np.clip(self._turn.step(angle), -1.0, 1.0))
+        speed = ego.speed
+        brake = desired_speed < g.brake_speed or (speed / max(desired_speed, 1e-6)) > g.brake_ratio
+        delta = float(np.clip(desired_speed - speed, 0.0, g.clip_delta))
+        throttle = float(np.clip(self._speed.step(delta), 0.0, g.max_throttle))
+        if brake:
+            return Control(steer=steer, throttle=0.0, brake=1.0)
+        return Control(steer=steer, throttle=throttle, brake=0.0)
+
+
+def reframe_waypoints(waypoints: np.ndarray, planned_at: EgoState, now: EgoState) -> np.ndarray:
+    """Move ego-frame waypoints planned at one pose into the ego frame of a later pose."""
+    world = local_to_world(waypoints, planned_at.x, planned_at.y, planned_at.yaw)
+    return world_to_local(world, now.x, now.y, now.yaw)
