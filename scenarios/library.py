@@ -363,7 +363,7 @@ def build_construction_two_ways(spec) -> Scene:  # noqa: ANN001
     taper = np.linspace(s0, s0 + zone, 8)
     w = spec.road.lane_width
     props = _props_along(path, taper, list(range(20, 28)), ActorKind.CONE, lateral=-w / 2 + 0.4)
-    props += _props_along(path, taper[1:-1], list(range(30, 36)), ActorKind.CONE, lateral=w / 2 - 0.6)
+    props += _props_along(path, taper[1:-1], list(range(30, 36)), ActorKind.CONE, lateral=0.5)
     props += _props_along(path, np.array([s0 + 2.0]), [40], ActorKind.BARRIER, lateral=0.0)
     props += _props_along(path, np.array([s0 + zone / 2]), [41], ActorKind.STATIC, lateral=0.0)
     behaviours: list[Behaviour] = [
@@ -384,7 +384,7 @@ def build_parking_exit(spec) -> Scene:  # noqa: ANN001
     park_keys = _keys_along(layout, lanes)
     drive_keys = _keys_along(layout, lanes - 1)
     start_s = 30.0
-    legs = [Leg(m.lane_index[park_keys[0]], start_s - EGO_REAR_AXLE_TO_CENTRE, start_s + 4.0)]
+    legs = [Leg(m.lane_index[park_keys[0]], start_s - EGO_REAR_AXLE_TO_CENTRE, start_s + 1.0, change_length=11.0)]
     legs += lane_path(m, [k for k in drive_keys], 0.0, None)
     legs[-1] = Leg(legs[-1].lane, legs[-1].s_from, min(legs[-1].s_to, length))
     route = build_route(m, spec.route_id, legs)
@@ -397,7 +397,8 @@ def build_parking_exit(spec) -> Scene:  # noqa: ANN001
     stations += [stations[0] + car + 1.5 + k * (car + 1.5) for k in range(3)]
     props = _props_along(park_path, np.array(stations), [11, 12, 13, 14, 15], ActorKind.CAR)
     speed = limit * spec.traffic.speed_factor
-    flows = [FlowSpec(drive_keys[0], 30.0 / max(speed, 1.0) / max(spec.traffic.density, 0.05) * 0.3, speed, jitter=2.0)]
+    headway = spec.param("flow_gap") / max(speed, 1.0)
+    flows = [FlowSpec(drive_keys[0], headway, speed, jitter=headway * 0.5)]
     vehicles = []
     for lane in range(lanes):
         lk = _keys_along(layout, lane)
@@ -541,18 +542,18 @@ SCENARIO_TYPES: dict[str, ScenarioType] = {
         ScenarioType(
             "HazardAtSideLaneTwoWays",
             lambda spec: build_hazard_side_lane(spec, two_ways=True),
-            {"bicycle_speed": (1.0, 6.0, 3.0), "timeout": (30.0, 180.0, 120.0), "oncoming_gap": (15.0, 200.0, 70.0)},
+            {"bicycle_speed": (1.0, 6.0, 3.0), "timeout": (30.0, 180.0, 120.0), "oncoming_gap": (15.0, 300.0, 130.0)},
         ),
         ScenarioType(
             "ConstructionObstacleTwoWays",
             build_construction_two_ways,
-            {"zone_length": (6.0, 30.0, 14.0), "timeout": (30.0, 180.0, 120.0), "oncoming_gap": (15.0, 200.0, 70.0)},
+            {"zone_length": (6.0, 30.0, 14.0), "timeout": (30.0, 180.0, 120.0), "oncoming_gap": (15.0, 300.0, 130.0)},
         ),
-        ScenarioType("ParkingExit", build_parking_exit, {"gap_front": (0.8, 5.0, 2.0)}),
+        ScenarioType("ParkingExit", build_parking_exit, {"gap_front": (3.0, 10.0, 5.0), "flow_gap": (20.0, 200.0, 60.0)}),
         ScenarioType("ParkingCrossingPedestrian", build_parking_crossing_pedestrian, {"trigger_distance": (8.0, 50.0, 22.0), "walk_speed": (0.6, 3.0, 1.4)}),
         ScenarioType("YieldToEmergencyVehicle", build_yield_to_emergency, {"ev_speed": (12.0, 30.0, 22.0), "duration": (10.0, 60.0, 25.0)}),
         ScenarioType("SequentialLaneChange", build_sequential_lane_change, {}),
-        ScenarioType("NonSignalizedJunctionLeftTurn", build_junction_left_turn, {"oncoming_gap": (10.0, 120.0, 45.0)}),
+        ScenarioType("NonSignalizedJunctionLeftTurn", build_junction_left_turn, {"oncoming_gap": (10.0, 200.0, 80.0)}),
         ScenarioType("BlockedIntersection", build_blocked_intersection, {"blocker_offset": (-6.0, 15.0, 4.0), "wait_time": (1.0, 20.0, 4.0)}),
     ]
 }

@@ -23,6 +23,7 @@ class Leg:
     lane: int
     s_from: float
     s_to: float
+    change_length: float = LANE_CHANGE_LENGTH  # when the next leg is on a neighbouring lane
 
 
 @dataclass(frozen=True)
@@ -90,8 +91,8 @@ def build_route(map_data: MapData, route_id: str, legs: list[Leg]) -> Route:
         if change:
             assert nxt is not None
             target = map_data.lanes[nxt.lane]
-            blend_s = np.arange(leg.s_to, min(leg.s_to + LANE_CHANGE_LENGTH, target.length), WAYPOINT_STEP / 2)
-            u = (blend_s - leg.s_to) / LANE_CHANGE_LENGTH
+            blend_s = np.arange(leg.s_to, min(leg.s_to + leg.change_length, target.length), WAYPOINT_STEP / 2)
+            u = (blend_s - leg.s_to) / leg.change_length
             w = u * u * (3 - 2 * u)
             blend = (1 - w)[:, None] * _along(lane, np.minimum(blend_s, lane.length)) + w[:, None] * _along(
                 target, blend_s

@@ -1,0 +1,434 @@
+"""The privileged rule-based expert: the teacher for imitation learning.
+
+At each agent tick it
+1. takes the route ahead as its path, shifted sideways to pass an obstacle (overtaking through the
+   next lane or the oncoming lane when the gap allows) or to make way for an emergency vehicle;
+2. finds the leader on that path: the nearest body inside the path's corridor now or, by a
+   constant-velocity prediction, within the next seconds (cut-ins, crossing pedestrians), plus
+   virtual stops where it must give way (junction gap acceptance, leaving a parking space);
+3. plans speed with IDM towards the curvature-limited speed limit, and returns six waypoints
+   0.5 s apart along the path with its own smooth control (pure pursuit and a jerk-limited
+   acceleration command), so its drives are comfortable while the waypoints stay the label.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from agent.base import RouteInfo
+from sim.dynamics import BicycleParams
+from sim.geometry import world_to_local
+from sim.roads import LaneKind, MapData
+from sim.route import Route
+from sim.types import (
+    EGO_LWH,
+    EGO_REAR_AXLE_TO_CENTRE,
+    PLAN_DT,
+    PLAN_STEPS,
+    ActorKind,
+    Control,
+    Observation,
+    Plan,
+    WorldState,
+)
+
+OVERTAKE_KINDS = (ActorKind.STATIC, ActorKind.CONE, ActorKind.BARRIER, ActorKind.BICYCLE)
+
+
+@dataclass(frozen=True)
+class ExpertConfig:
+    """Tuning of the expert. Distances in m, times in s, accelerations in m/s^2."""
+
+    horizon: float = 70.0
+    max_accel: float = 1.8
+    comfort_decel: float = 2.5
+    max_decel: float = 7.5
+    jerk: float = 3.5
+    time_gap: float = 1.3
+    stop_gap: float = 4.0
+    lat_accel: float = 2.2
+    corridor_margin: float = 0.45
+    predict_times: tuple[float, ...] = (0.5, 1.0, 1.5, 2.0, 2.5, 3.0)
+    junction_clear_margin: float = 2.0
+    overtake_min_speed_ratio: float = 0.5
+
+
+@dataclass
+class _Obstacle:
+    station: float  # along the path, of the near face
+    speed: float  # along the path
+
+
+class ExpertAgent:
+    """Rule-based privileged expert (see module docstring)."""
+
+    privileged = True
+    uses_sensors = False
+
+    def __init__(self, config: ExpertConfig = ExpertConfig(), params: BicycleParams = BicycleParams()) -> None:
+        self.config = config
+        self.params = params
+
+    def reset(self, route_info: RouteInfo) -> None:
+        if route_info.route is None or route_info.map is None:
+            raise ValueError("the expert is privileged: RouteInfo must carry the route and the map")
+        self.route: Route = route_info.route
+        self.map: MapData = route_info.map
+        self._index = 0
+        self._accel = 0.0
+        self._offset_side = 0.0  # lateral shift currently applied (m, left positive)
+        self._shift: tuple[float, float, float] | None = None  # (start, end, offset) in route stations
+        self._junction_committed = False
+
+    # ------------------------------------------------------------------ main step
+    def act(self, obs: Observation) -> Plan:
+        world = obs.privileged
+        if world is None:
+            raise ValueError("the expert needs Observation.privileged (the WorldState)")
+        ego = world.ego
+        self._index = self.route.nearest_index(ego.xy, self._index)
+        s_ego = float(self.route.stations[self._index])
+        self._update_shift(world, s_ego)
+        path, stations, speed_limits = self._path(s_ego)
+        obstacles = self._obstacles(world, path, stations)
+        obstacles += self._give_way(world, path, stations, s_ego)
+        target = self._target_speeds(path, stations, speed_limits)
+        accel = self._idm(ego.speed, target, obstacles, stations)
+        accel = self._limit_jerk(accel)
+        waypoints_world = self._rollout(ego.speed, accel, target, obstacles, path, stations)
+        control = self._control(world, path, stations, accel)
+        waypoints = world_to_local(waypoints_world, ego.x, ego.y, ego.yaw)
+        return Plan(waypoints=waypoints, control=control)
+
+    # ------------------------------------------------------------------ path
+    def _path(self, s_ego: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Route points ahead (with the current sideways shift), extended straight past the goal."""
+        r = self.route
+        i0 = max(self._index - 2, 0)
+        i1 = min(len(r.waypoints), self._index + int(self.config.horizon) + 1)
+        pts = r.waypoints[i0:i1].copy()
+        st = r.stations[i0:i1].copy()
+        limits = np.array([self.map.lanes[k].speed_limit for k in r.lanes[i0:i1]])
+        if self._shift is not None:
+            start, end, offset = self._shift
+            w = _ramp(st, start, end, 12.0)
+            h = r.headings[i0:i1]
+            pts = pts + (w * offset)[:, None] * np.stack([-np.sin(h), np.cos(h)], axis=1)
+        missing = self.config.horizon - (st[-1] - s_ego)
+        if missing > 0:
+            n = int(missing) + 1
+            h = r.headings[-1]
+            ext = pts[-1] + np.arange(1, n + 1)[:, None] * np.array([np.cos(h), np.sin(h)])
+            pts = np.concatenate([pts, ext])
+            st = np.concatenate([st, st[-1] + np.arange(1, n + 1)])
+            limits = np.concatenate([limits, np.full(n, limits[-1])])
+        return pts, st - s_ego, limits
+
+    def _update_shift(self, world: WorldState, s_ego: float) -> None:
+        """Decide whether to pass an obstacle or make way for an emergency vehicle."""
+        if self._shift is not None:
+            start, end, offset = self._shift
+            if s_ego > end + 15.0:
+                self._shift = None
+            elif s_ego < start - 15.0 and not self._side_clear(world, s_ego, start, end, offset):
+                self._shift = None  # not started yet and the gap closed: wait behind
+            return
+        overtake = self._overtake_need(world, s_ego)
+        if overtake is not None:
+            start, end = overtake
+            offset = self._free_side(world, s_ego)
+            if offset is not None and self._side_clear(world, s_ego, start, end, offset):
+                self._shift = (start, end, offset)
+            return
+        ev = self._emergency_behind(world, s_ego)
+        if ev is not None:
+            offset = self._free_side(world, s_ego, prefer_right=True, same_direction_only=True)
+            if offset is not None and self._side_clear(world, s_ego, s_ego + 10.0, s_ego + 80.0, offset):
+                self._shift = (s_ego + 10.0, s_ego + 80.0, offset)
+
+    def _route_frame(self, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Station and lateral offset of points relative to the route (nearest waypoint)."""
+        r = self.route
+        d = np.linalg.norm(r.waypoints[None, :, :] - xy[:, None, :], axis=2)
+        k = np.argmin(d, axis=1)
+        h = r.headings[k]
+        rel = xy - r.waypoints[k]
+        along = rel[:, 0] * np.cos(h) + rel[:, 1] * np.sin(h)
+        lat = -rel[:, 0] * np.sin(h) + rel[:, 1] * np.cos(h)
+        return r.stations[k] + along, lat
+
+    def _overtake_need(self, world: WorldState, s_ego: float) -> tuple[float, float] | None:
+        """Route span (start, end) blocked by slow obstacles that one should pass, if any ahead."""
+        a = world.actors
+        if len(a) == 0:
+            return None
+        kinds = np.isin(a.kind, [int(k) for k in OVERTAKE_KINDS])
+        slow = a.speed < 0.5 * max(self.route_speed(), 1.0)
+        near = np.linalg.norm(a.xyz[:, :2] - world.ego.xy, axis=1) < 60.0
+        cand = np.flatnonzero(kinds & slow & near)
+        if len(cand) == 0:
+            return None
+        s, lat = self._route_frame(a.xyz[cand, :2])
+        half = EGO_LWH[1] / 2 + a.lwh[cand, 1] / 2 + self.config.corridor_margin
+        block = (np.abs(lat) < half) & (s > s_ego) & (s < s_ego + 45.0)
+        if not np.any(block):
+            return None
+        # The blocked span grows over every obstacle of the group within 12 m of each other.
+        s_all = np.sort(s[(np.abs(lat) < half + 1.5) & (s > s_ego - 5.0)])
+        start = float(s[block].min())
+        end = start
+        for value in s_all:
+            if value >= start and value - end < 12.0:
+                end = float(value)
+        speed_extra = float(np.max(a.speed[cand])) * 6.0
+        return start - 4.0, end + 4.0 + speed_extra
+
+    def route_speed(self) -> float:
+        return float(self.map.lanes[int(self.route.lanes[self._index])].speed_limit)
+
+    def _free_side(self, world: WorldState, s_ego: float, prefer_right: bool = False, same_direction_only: bool = False) -> float | None:
+        """Offset to a neighbouring lane (same direction first, then the oncoming one)."""
+        lane = self.map.lanes[int(self.route.lanes[self._index])]
+        sides = [(lane.right, -1.0), (lane.left, 1.0)] if prefer_right else [(lane.left, 1.0), (lane.right, -1.0)]
+        for neighbour, sign in sides:
+            if neighbour is not None and self.map.lanes[neighbour].kind == LaneKind.DRIVING:
+                return sign * lane.width
+        if same_direction_only:
+            return None
+        # An oncoming lane on the left: any lane at one lane width to the left with opposite heading.
+        h = self.route.headings[self._index]
+        probe = self.route.waypoints[self._index] + lane.width * np.array([-np.sin(h), np.cos(h)])
+        for k in self.map.lanes_at(probe[None])[0]:
+            other = self.map.lanes[k]
+            j = int(np.argmin(np.linalg.norm(other.points - probe, axis=1)))
+            if np.cos(other.headings[j] - h) < -0.5:
+                return lane.width
+        return None
+
+    def _side_clear(self, world: WorldState, s_ego: float, start: float, end: float, offset: float) -> bool:
+        """No vehicle in the target lane conflicts with our stay there (oncoming or alongside)."""
+        a = world.actors
+        moving = np.isin(a.kind, [int(k) for k in OVERTAKE_KINDS], invert=True)
+        if not np.any(moving):
+            return True
+        xy = a.xyz[moving, :2]
+        s, lat = self._route_frame(xy)
+        in_lane = np.abs(lat - offset) < 2.6
+        if not np.any(in_lane):
+            return True
+        heading = a.yaw[moving]
+        k = np.clip(np.searchsorted(self.route.stations, s), 0, len(self.route.headings) - 1)
+        oncoming = np.cos(heading - self.route.headings[k]) < 0
+        v_ego = max(world.ego.speed, 3.0)
+        t_clear = (end - s_ego + 10.0) / max(v_ego, 6.0) + 3.0
+        speeds = a.speed[moving]
+        for i in np.flatnonzero(in_lane):
+            if oncoming[i]:
+                # Where the oncoming car will be when we are done must still be ahead of the zone.
+                if s[i] > s_ego - 5.0 and s[i] - speeds[i] * t_clear < end + 15.0:
+                    return False
+            else:
+                rel = s[i] - s_ego
+                closing = speeds[i] - world.ego.speed
+                if -25.0 < rel < 12.0 or (rel <= -25.0 and closing * 4.0 > -rel - 10.0):
+                    return False
+        return True
+
+    def _emergency_behind(self, world: WorldState, s_ego: float) -> int | None:
+        a = world.actors
+        ev = np.flatnonzero((a.kind == int(ActorKind.EMERGENCY)) & a.light_on)
+        if len(ev) == 0:
+            return None
+        s, lat = self._route_frame(a.xyz[ev, :2])
+        behind = (s < s_ego) & (s > s_ego - 90.0) & (np.abs(lat) < 2.0)
+        return int(ev[np.argmax(behind)]) if np.any(behind) else None
+
+    # ------------------------------------------------------------------ obstacles
+    def _obstacles(self, world: WorldState, path: np.ndarray, stations: np.ndarray) -> list[_Obstacle]:
+        """Bodies in the path corridor now or by constant-velocity prediction."""
+        a = world.actors
+        out: list[_Obstacle] = []
+        if len(a) == 0:
+            return out
+        ego_front = EGO_LWH[0] / 2 + EGO_REAR_AXLE_TO_CENTRE
+        near = np.flatnonzero(np.linalg.norm(a.xyz[:, :2] - world.ego.xy, axis=1) < self.config.horizon + 10.0)
+        seg = np.diff(path, axis=0)
+        seg_h = np.arctan2(seg[:, 1], seg[:, 0])
+        seg_h = np.append(seg_h, seg_h[-1])
+        v_ego = world.ego.speed
+        for i in near:
+            half = EGO_LWH[1] / 2 + self.config.corridor_margin
+            rel_h = a.yaw[i]
+            extent = a.lwh[i]
+            for t in (0.0, *self.config.predict_times):
+                xy = a.xyz[i, :2] + a.velocity[i] * t
+                d = np.linalg.norm(path - xy, axis=1)
+                j = int(np.argmin(d))
+                if j == 0 and t == 0.0 and stations[0] < -1.0 and d[j] > 3.0:
+                    break
+                dh = rel_h - seg_h[j]
+                body = 0.5 * (abs(extent[1] * np.cos(dh)) + abs(extent[0] * np.sin(dh)))
+                if d[j] > half + body:
+                    continue
+                along = float(np.dot(a.velocity[i], [np.cos(seg_h[j]), np.sin(seg_h[j])]))
+                reach = 0.5 * (abs(extent[0] * np.cos(dh)) + abs(extent[1] * np.sin(dh)))
+                s_near = stations[j] - reach - ego_front
+                if s_near < -ego_front - 1.0 and t == 0.0:
+                    break  # beside or behind us
+                if t > 0.0:
+                    # Only a predicted conflict if we would be there at about that time.
+                    t_ego = s_near / max(v_ego, 1.0)
+                    if s_near < 0 or t_ego > t + 2.0:
+                        continue
+                    along = min(along, 0.0) if along < 0 else 0.0
+                out.append(_Obstacle(max(s_near, 0.0), max(along, 0.0)))
+                break
+        return out
+
+    def _give_way(self, world: WorldState, path: np.ndarray, stations: np.ndarray, s_ego: float) -> list[_Obstacle]:
+        """Virtual stops: junction gap acceptance and leaving a parking space."""
+        out = []
+        stop = self._junction_stop(world, path, stations)
+        if stop is not None:
+            out.append(_Obstacle(stop, 0.0))
+        park = self._parking_stop(world, s_ego)
+        if park is not None:
+            out.append(_Obstacle(park, 0.0))
+        return out
+
+    def _junction_stop(self, world: WorldState, path: np.ndarray, stations: np.ndarray) -> float | None:
+        if not self.map.junctions:
+            return None
+        inside = self.map.in_junction(path)
+        if self._junction_committed or inside[np.searchsorted(stations, 0.0)]:
+            if inside[np.searchsorted(stations, 0.0)]:
+                self._junction_committed = True
+            return None
+        if not np.any(inside):
+            return None
+        k_in = int(np.argmax(inside))
+        k_out = k_in + int(np.argmin(inside[k_in:])) if not inside[-1] else len(path) - 1
+        s_in, s_out = stations[k_in], stations[k_out]
+        if s_in > 35.0:
+            return None
+        conflict = path[k_in : k_out + 1 : 2]
+        v = world.ego.speed
+        a_max = self.config.max_accel
+        front = EGO_REAR_AXLE_TO_CENTRE + EGO_LWH[0] / 2
+        d_in = max(s_in - front, 0.0)
+        d_out = s_out + EGO_LWH[0]
+        # Times to reach and to clear the conflict zone, accelerating from the current speed.
+        t_in = (-v + np.sqrt(v * v + 2 * a_max * d_in)) / a_max
+        t_out = (-v + np.sqrt(v * v + 2 * a_max * d_out)) / a_max + self.config.junction_clear_margin
+        a = world.actors
+        moving = np.flatnonzero(a.speed > 0.5)
+        times = np.arange(0.0, t_out + 0.25, 0.25)
+        for i in moving:
+            future = a.xyz[i, :2][None] + a.velocity[i][None] * times[:, None]
+            d = np.min(np.linalg.norm(future[:, None, :] - conflict[None], axis=2), axis=1)
+            hits = times[d < 2.5 + a.lwh[i, 1] / 2]
+            if len(hits) and hits[0] >= t_in - 1.5:
+                return max(s_in - 2.0 - front, 0.0)
+        return None
+
+    def _parking_stop(self, world: WorldState, s_ego: float) -> float | None:
+        lane = self.map.lanes[int(self.route.lanes[self._index])]
+        start_lane = self.map.lanes[int(self.route.lanes[0])]
+        if start_lane.kind != LaneKind.PARKING or world.ego.speed > 1.0 or s_ego > 25.0 or lane.kind == LaneKind.JUNCTION:
+            return None
+        a = world.actors
+        moving = np.flatnonzero(a.speed > 0.5)
+        if len(moving) == 0:
+            return None
+        s, lat = self._route_frame(a.xyz[moving, :2])
+        # Cars coming up behind in the lane we merge into, close or fast.
+        rel = s - s_ego
+        danger = (rel < 15.0) & (rel > -90.0) & (rel + a.speed[moving] * 6.0 > -8.0)
+        return 0.0 if np.any(danger) else None
+
+    # ------------------------------------------------------------------ speed
+    def _target_speeds(self, path: np.ndarray, stations: np.ndarray, limits: np.ndarray) -> np.ndarray:
+        """Per path point: the speed limit, capped by curvature, with braking distance to curves."""
+        d1 = np.gradient(path, axis=0)
+        d2 = np.gradient(d1, axis=0)
+        curvature = np.abs(d1[:, 0] * d2[:, 1] - d1[:, 1] * d2[:, 0]) / np.maximum(np.linalg.norm(d1, axis=1) ** 3, 1e-6)
+        curvature = np.convolve(curvature, np.ones(5) / 5, mode="same")
+        v = np.minimum(limits, np.sqrt(self.config.lat_accel / np.maximum(curvature, 1e-4)))
+        # Look ahead: v at a point must allow slowing down to any later point at comfort decel.
+        b = self.config.comfort_decel * 0.6
+        ahead = np.sqrt(v**2 + 2 * b * np.maximum(stations[None, :] - stations[:, None], 0.0))
+        mask = stations[None, :] >= stations[:, None]
+        return np.min(np.where(mask, ahead, np.inf), axis=1)
+
+    def _idm(self, v: float, target: np.ndarray, obstacles: list[_Obstacle], stations: np.ndarray) -> float:
+        c = self.config
+        v0 = float(target[np.searchsorted(stations, 0.0)])
+        a = c.max_accel * (1 - (v / max(v0, 0.1)) ** 4)
+        if v > v0:
+            a = max(-c.comfort_decel, c.max_accel * (1 - (v / max(v0, 0.1)) ** 4))
+        for obs in obstacles:
+            gap = max(obs.station, 0.01)
+            dv = v - obs.speed
+            desired = c.stop_gap + v * c.time_gap + v * dv / (2 * np.sqrt(c.max_accel * c.comfort_decel))
+            a_idm = c.max_accel * (1 - (v / max(v0, 0.1)) ** 4 - (max(desired, 0.0) / gap) ** 2)
+            # Kinematic braking need: the decel that stops us (relative) before the gap closes.
+            need = dv * dv / (2 * max(gap - 1.0, 0.3)) if dv > 0 else 0.0
+            a = min(a, a_idm, -need if need > c.comfort_decel else a_idm)
+        return float(np.clip(a, -c.max_decel, c.max_accel))
+
+    def _limit_jerk(self, accel: float) -> float:
+        c = self.config
+        step = c.jerk * PLAN_DT / PLAN_STEPS * 2 * 5
+        if accel < self._accel - step and accel < -c.comfort_decel:
+            self._accel = accel  # emergencies are not jerk-limited
+        else:
+            self._accel = float(np.clip(accel, self._accel - step, self._accel + step))
+        return self._accel
+
+    def _rollout(self, v: float, accel: float, target: np.ndarray, obstacles: list[_Obstacle], path: np.ndarray, stations: np.ndarray) -> np.ndarray:
+        """Positions at 0.5 s steps for the next 3 s, re-evaluating IDM as the obstacles advance."""
+        s = 0.0
+        out = []
+        dt = 0.1
+        a = accel
+        for k in range(int(PLAN_STEPS * PLAN_DT / dt)):
+            v = max(0.0, v + a * dt)
+            s += v * dt
+            moved = [_Obstacle(o.station + o.speed * (k + 1) * dt - s, o.speed) for o in obstacles]
+            shifted = stations - s
+            a = self._idm(v, target, moved, shifted)
+            if (k + 1) % int(PLAN_DT / dt) == 0:
+                out.append(_interp_path(path, stations, s))
+        return np.array(out)
+
+    # ------------------------------------------------------------------ control
+    def _control(self, world: WorldState, path: np.ndarray, stations: np.ndarray, accel: float) -> Control:
+        ego = world.ego
+        p = self.params
+        lookahead = float(np.clip(0.7 * ego.speed + 3.0, 4.0, 14.0))
+        aim = world_to_local(_interp_path(path, stations, lookahead)[None], ego.x, ego.y, ego.yaw)[0]
+        curvature = 2.0 * aim[1] / max(float(aim @ aim), 1e-3)
+        steer = float(np.arctan(curvature * p.wheelbase) / p.max_steer)
+        v = max(ego.speed, 0.0)
+        resist = p.drag * v * v + (p.rolling if v > 0 else 0.0)
+        need = accel + resist
+        if ego.speed < 0.05 and accel <= 0.0:
+            return Control(steer=steer, throttle=0.0, brake=0.4)
+        if need >= 0:
+            capacity = p.max_accel * max(1e-3, 1.0 - v / p.top_speed)
+            return Control(steer=steer, throttle=need / capacity, brake=0.0)
+        return Control(steer=steer, throttle=0.0, brake=-need / p.max_decel)
+
+
+def _ramp(s: np.ndarray, start: float, end: float, length: float) -> np.ndarray:
+    """0 before start - length, 1 between start and end, smooth ramps of `length` on both sides."""
+    up = np.clip((s - (start - length)) / length, 0, 1)
+    down = np.clip(((end + length) - s) / length, 0, 1)
+    w = np.minimum(up, down)
+    return w * w * (3 - 2 * w)
+
+
+def _interp_path(path: np.ndarray, stations: np.ndarray, s: float) -> np.ndarray:
+    return np.array([np.interp(s, stations, path[:, 0]), np.interp(s, stations, path[:, 1])])

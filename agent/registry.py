@@ -1,0 +1,49 @@
+"""Agents by name: built-ins, the SpaRC-AD checkpoints, and users' own `module:Class`."""
+
+from __future__ import annotations
+
+import importlib
+
+from agent.base import Agent
+
+BUILTIN = ("expert", "stop", "constant-velocity", "sparcad", "camera-only")
+
+
+class AgentError(ValueError):
+    """An agent that cannot be created; the message is one line."""
+
+
+def make_agent(name: str, checkpoint: str | None = None) -> Agent:
+    """The agent called `name`, or a class given as `module:Class` (constructed without arguments,
+    or with `checkpoint=` when a checkpoint is given)."""
+    if name == "expert":
+        from agent.expert import ExpertAgent
+
+        return ExpertAgent()
+    if name == "stop":
+        from agent.baselines import StopAgent
+
+        return StopAgent()
+    if name == "constant-velocity":
+        from agent.baselines import ConstantVelocityAgent
+
+        return ConstantVelocityAgent()
+    if name in ("sparcad", "camera-only"):
+        from agent.sparcad import make_agent as make_sparcad
+
+        return make_sparcad(name, checkpoint)
+    if ":" in name:
+        module_name, _, class_name = name.partition(":")
+        try:
+            module = importlib.import_module(module_name)
+        except ImportError as exc:
+            raise AgentError(f"--agent {name}: cannot import module {module_name!r} ({exc})") from None
+        cls = getattr(module, class_name, None)
+        if cls is None:
+            raise AgentError(f"--agent {name}: module {module_name!r} has no class {class_name!r}")
+        agent = cls(checkpoint=checkpoint) if checkpoint else cls()
+        missing = [m for m in ("reset", "act") if not callable(getattr(agent, m, None))]
+        if missing:
+            raise AgentError(f"--agent {name}: {class_name} lacks {', '.join(missing)} of the Agent protocol")
+        return agent
+    raise AgentError(f"--agent {name}: unknown agent; allowed: {', '.join(BUILTIN)} or module:Class")
