@@ -1,0 +1,254 @@
+"""The closed-loop runner: one route end to end, and a suite of routes over a pool of workers.
+
+One tick (DESIGN.md): the world at 20 Hz, the agent at 10 Hz, the tracker every tick, the
+monitors every tick. Each route runs in its own worker process; its record and ego log are
+written atomically the moment it finishes, so an interrupted run resumes where it stopped.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+import traceback
+import zlib
+from collections.abc import Callable, Iterable, Sequence
+from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
+from dataclasses import dataclass, field
+from multiprocessing import get_context
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from agent.base import Agent, RouteInfo
+from eval.infractions import RouteMeta, default_save_name
+from eval.monitors import RouteMonitor, junction_completion
+from eval.results import load_records, write_metric_info, write_outputs, write_record
+from eval.scoring import SuiteSummary
+from scenarios.library import build
+from scenarios.schema import ScenarioSpec
+from sim.scene import Scene
+from sim.simulation import Simulation
+from sim.tracker import PIDTracker, reframe_waypoints
+from sim.types import AGENT_HZ, SIM_HZ, Observation, Plan, WorldState
+
+logger = logging.getLogger(__name__)
+
+TICKS_PER_PLAN = SIM_HZ // AGENT_HZ
+
+
+@dataclass(frozen=True)
+class RouteJob:
+    """Everything a worker needs to drive one route, picklable.
+
+    agent_factory: a picklable callable returning a fresh Agent (e.g. functools.partial of
+    `agent.registry.make_agent`); wall_budget: seconds of wall clock before the route is stopped
+    as `Failed - Simulation crashed`.
+    """
+
+    index: int
+    spec: ScenarioSpec
+    suite_seed: int
+    repetition: int
+    run_dir: Path
+    agent_factory: Callable[[], Agent]
+    wall_budget: float = 1800.0
+    record_dir: Path | None = None
+
+    @property
+    def meta_route_id(self) -> str:
+        return f"RouteScenario_{self.spec.route_id}_rep{self.repetition}"
+
+
+def route_seed(suite_seed: int, route_id: str, repetition: int) -> np.random.SeedSequence:
+    """The root of every random stream of a route: (suite seed, route id, repetition)."""
+    return np.random.SeedSequence([suite_seed, zlib.crc32(route_id.encode()), repetition])
+
+
+def seeded_spec(job: RouteJob) -> ScenarioSpec:
+    """The spec with its scene seed derived from the suite seed, so `--seed` changes the traffic."""
+    root = route_seed(job.suite_seed, job.spec.route_id, job.repetition)
+    scene_seed = int(root.spawn(1)[0].generate_state(1)[0]) ^ job.spec.seed
+    return job.spec.model_copy(update={"seed": scene_seed % (2**31)})
+
+
+def route_meta(job: RouteJob, scene: Scene | None = None) -> RouteMeta:
+    spec = job.spec
+    route_id = job.meta_route_id
+    junction = None
+    if scene is not None:
+        junction = junction_completion(scene.route, scene.map)
+    return RouteMeta(
+        index=job.index,
+        route_id=route_id,
+        scenario_name=spec.scenario_name,
+        scenario_type=spec.type,
+        town_name=spec.town,
+        weather_id=spec.weather_id,
+        save_name=default_save_name(route_id, spec.town, spec.scenario_name, spec.weather_id),
+        junction_completion=junction,
+    )
+
+
+class ObservationBuilder:
+    """Observations for an agent: privileged state and, for sensor agents, rendered sensors."""
+
+    def __init__(self, agent: Agent, scene: Scene, seed: np.random.SeedSequence) -> None:
+        self.agent = agent
+        self.scene = scene
+        self.rng = np.random.default_rng(seed)
+        self.suite = None
+        if getattr(agent, "uses_sensors", False):
+            from sensors.observation import SensorSuite
+
+            rig = getattr(agent, "rig", None)
+            self.suite = SensorSuite(rig() if callable(rig) else rig, int(seed.generate_state(1)[0]))
+        self._index = 0
+
+    def observe(self, world: WorldState) -> Observation:
+        route = self.scene.route
+        self._index = route.nearest_index(world.ego.box_centre, self._index)
+        target, command = route.target_and_command(world.ego.xy, world.ego.yaw, self._index)
+        privileged = world if self.agent.privileged else None
+        if self.suite is not None:
+            obs = self.suite.observe(world, target, command, self.rng)
+            if privileged is not None:
+                from dataclasses import replace
+
+                obs = replace(obs, privileged=privileged)
+            return obs
+        ego = world.ego
+        return Observation(
+            timestamp=world.time,
+            speed=ego.speed,
+            imu=np.array([ego.accel, ego.lat_accel, ego.yaw_rate]),
+            command=command,
+            target_point=target,
+            privileged=privileged,
+        )
+
+
+@dataclass
+class RouteOutcome:
+    route_id: str
+    record: dict[str, Any] | None
+    error: str | None = None
+    wall_time: float = 0.0
+    ticks: int = 0
+    extras: dict[str, Any] = field(default_factory=dict)
+
+
+def _plan_is_finite(plan: Plan) -> bool:
+    if plan.control is not None:
+        return bool(np.isfinite([plan.control.steer, plan.control.throttle, plan.control.brake]).all())
+    return bool(np.all(np.isfinite(plan.waypoints)))
+
+
+def drive(job: RouteJob) -> RouteOutcome:
+    """Drive one route in this process and write its record and ego log. Never raises for a route
+    that fails: an agent error is `Failed - Agent crashed`, a simulation error or an exceeded wall
+    budget `Failed - Simulation crashed`, each with the error in the record's meta."""
+    start = time.perf_counter()
+    spec = seeded_spec(job)
+    root = route_seed(job.suite_seed, job.spec.route_id, job.repetition)
+    sensor_seed = root.spawn(2)[1]
+    scene = build(spec)
+    meta = route_meta(job, scene)
+    monitor = RouteMonitor(scene.route, scene.map, meta)
+    crash: str | None = None
+    error: str | None = None
+    sim = Simulation(scene)
+    try:
+        world = sim.reset()
+        try:
+            agent = job.agent_factory()
+            agent.reset(
+                RouteInfo(
+                    route_id=meta.route_id,
+                    route_waypoints=scene.route.waypoints,
+                    seed=int(root.generate_state(1)[0]),
+                    route=scene.route if agent.privileged else None,
+                    map=scene.map if agent.privileged else None,
+                )
+            )
+            observer = ObservationBuilder(agent, scene, sensor_seed)
+        except Exception:  # noqa: BLE001 - any agent failure is the agent's
+            crash, error = "Agent crashed", traceback.format_exc(limit=8)
+        tracker = PIDTracker()
+        plan: Plan | None = None
+        planned_at = world.ego
+        while crash is None and not monitor.done:
+            if world.tick % TICKS_PER_PLAN == 0:
+                try:
+                    plan = agent.act(observer.observe(world))
+                    if not _plan_is_finite(plan):
+                        raise ValueError("the agent returned NaN or infinite values")
+                except Exception:  # noqa: BLE001
+                    crash, error = "Agent crashed", traceback.format_exc(limit=8)
+                    break
+                planned_at = world.ego
+            assert plan is not None
+            control = plan.control or tracker.track(reframe_waypoints(plan.waypoints, planned_at, world.ego), world.ego)
+            world = sim.step(control)
+            monitor.update(world)
+            if time.perf_counter() - start > job.wall_budget:
+                crash, error = "Simulation crashed", f"wall-clock budget of {job.wall_budget:.0f} s exceeded"
+    except Exception:  # noqa: BLE001 - a failure of ours, not the agent's
+        crash, error = "Simulation crashed", traceback.format_exc(limit=8)
+    finally:
+        sim.close()
+    wall = time.perf_counter() - start
+    record = monitor.finish(duration_system=round(wall, 3), crash_reason=crash)
+    if error is not None:
+        record.setdefault("meta", {})["error"] = error.strip().splitlines()[-1]
+        logger.warning("route %s: %s", meta.route_id, error.strip().splitlines()[-1])
+    write_metric_info(job.run_dir, meta.save_name, monitor.metric_info)
+    write_record(job.run_dir, record)
+    return RouteOutcome(meta.route_id, record, error, wall, monitor.ticks)
+
+
+def _drive_safely(job: RouteJob) -> RouteOutcome:
+    """Pool entry point: even a failure to set the route up comes back as text, never as an
+    exception object (libsumo's do not pickle)."""
+    try:
+        return drive(job)
+    except Exception:  # noqa: BLE001
+        return RouteOutcome(job.meta_route_id, None, traceback.format_exc(limit=8))
+
+
+def run_suite(
+    jobs: Sequence[RouteJob],
+    run_dir: Path,
+    workers: int = 1,
+    progress: Callable[[Iterable[RouteOutcome], int], Iterable[RouteOutcome]] | None = None,
+    sensors: Sequence[str] = (),
+) -> SuiteSummary:
+    """Run every job without a valid record in run_dir, then write results.json, merged.json and
+    summary.md. Routes run in worker processes when workers > 1."""
+    run_dir = Path(run_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    metas = [route_meta(job, build(seeded_spec(job))) for job in jobs]
+    loaded = load_records(run_dir, metas)
+    todo = [job for job in jobs if job.meta_route_id not in loaded.done]
+    outcomes = _execute(todo, workers)
+    if progress is not None:
+        outcomes = progress(outcomes, len(todo))
+    for outcome in outcomes:
+        if outcome.record is None:
+            logger.error("route %s could not run: %s", outcome.route_id, outcome.error)
+    final = load_records(run_dir, metas)
+    return write_outputs(run_dir, metas, list(final.records), sensors)
+
+
+def _execute(jobs: Sequence[RouteJob], workers: int) -> Iterable[RouteOutcome]:
+    if workers <= 1 or len(jobs) <= 1:
+        for job in jobs:
+            yield _drive_safely(job)
+        return
+    # One route per task; fresh worker processes (spawn) keep one simulator per process.
+    with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn"), max_tasks_per_child=1) as pool:
+        pending: set[Future] = {pool.submit(_drive_safely, job) for job in jobs}
+        while pending:
+            finished, pending = wait(pending, return_when=FIRST_COMPLETED)
+            for future in finished:
+                yield future.result()
