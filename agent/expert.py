@@ -53,6 +53,7 @@ class ExpertConfig:
     predict_times: tuple[float, ...] = (0.5, 1.0, 1.5, 2.0, 2.5, 3.0)
     junction_clear_margin: float = 2.0
     overtake_min_speed_ratio: float = 0.5
+    caution_speed: float = 7.0  # next to stopped queues or parked cars, where someone may pull out
 
 
 @dataclass
@@ -80,7 +81,7 @@ class ExpertAgent:
         self._accel = 0.0
         self._offset_side = 0.0  # lateral shift currently applied (m, left positive)
         self._shift: tuple[float, float, float] | None = None  # (start, end, offset) in route stations
-        self._junction_committed = False
+        self._in_junction = False
 
     # ------------------------------------------------------------------ main step
     def act(self, obs: Observation) -> Plan:
@@ -92,9 +93,12 @@ class ExpertAgent:
         s_ego = float(self.route.stations[self._index])
         self._update_shift(world, s_ego)
         path, stations, speed_limits = self._path(s_ego)
-        obstacles = self._obstacles(world, path, stations)
-        obstacles += self._give_way(world, path, stations, s_ego)
+        obstacles = self._give_way(world, path, stations, s_ego)
+        # Inside a junction we commit: crossing traffic yields to us rather than us stopping in its way.
+        obstacles += self._obstacles(world, path, stations, predict=not self._in_junction)
         target = self._target_speeds(path, stations, speed_limits)
+        if self._beside_stationary_vehicles(world):
+            target = np.minimum(target, self.config.caution_speed)
         accel = self._idm(ego.speed, target, obstacles, stations)
         accel = self._limit_jerk(accel)
         waypoints_world = self._rollout(ego.speed, accel, target, obstacles, path, stations)
@@ -185,6 +189,20 @@ class ExpertAgent:
         speed_extra = float(np.max(a.speed[cand])) * 6.0
         return start - 4.0, end + 4.0 + speed_extra
 
+    def _beside_stationary_vehicles(self, world: WorldState) -> bool:
+        """Two or more stopped vehicles just beside our lane within 35 m ahead."""
+        a = world.actors
+        stopped = np.flatnonzero(np.isin(a.kind, [int(ActorKind.CAR), int(ActorKind.TRUCK), int(ActorKind.BUS)]) & (a.speed < 0.3))
+        if len(stopped) < 2:
+            return False
+        near = stopped[np.linalg.norm(a.xyz[stopped, :2] - world.ego.xy, axis=1) < 45.0]
+        if len(near) < 2:
+            return False
+        s, lat = self._route_frame(a.xyz[near, :2])
+        s_ego = float(self.route.stations[self._index])
+        beside = (np.abs(lat) > 1.8) & (np.abs(lat) < 5.5) & (s > s_ego - 5.0) & (s < s_ego + 35.0)
+        return int(np.sum(beside)) >= 2
+
     def route_speed(self) -> float:
         return float(self.map.lanes[int(self.route.lanes[self._index])].speed_limit)
 
@@ -246,7 +264,7 @@ class ExpertAgent:
         return int(ev[np.argmax(behind)]) if np.any(behind) else None
 
     # ------------------------------------------------------------------ obstacles
-    def _obstacles(self, world: WorldState, path: np.ndarray, stations: np.ndarray) -> list[_Obstacle]:
+    def _obstacles(self, world: WorldState, path: np.ndarray, stations: np.ndarray, predict: bool = True) -> list[_Obstacle]:
         """Bodies in the path corridor now or by constant-velocity prediction."""
         a = world.actors
         out: list[_Obstacle] = []
@@ -262,8 +280,11 @@ class ExpertAgent:
             half = EGO_LWH[1] / 2 + self.config.corridor_margin
             rel_h = a.yaw[i]
             extent = a.lwh[i]
-            for t in (0.0, *self.config.predict_times):
-                xy = a.xyz[i, :2] + a.velocity[i] * t
+            # A vehicle pulling out accelerates: predict it at no less than walking pace on its heading.
+            heading_v = max(float(a.speed[i]), 2.0) * np.array([np.cos(a.yaw[i]), np.sin(a.yaw[i])])
+            velocity = heading_v if a.speed[i] > 0.05 else a.velocity[i]
+            for t in (0.0, *self.config.predict_times) if predict else (0.0,):
+                xy = a.xyz[i, :2] + velocity * t
                 d = np.linalg.norm(path - xy, axis=1)
                 j = int(np.argmin(d))
                 if j == 0 and t == 0.0 and stations[0] < -1.0 and d[j] > 3.0:
@@ -302,11 +323,10 @@ class ExpertAgent:
         if not self.map.junctions:
             return None
         inside = self.map.in_junction(path)
-        if self._junction_committed or inside[np.searchsorted(stations, 0.0)]:
-            if inside[np.searchsorted(stations, 0.0)]:
-                self._junction_committed = True
-            return None
-        if not np.any(inside):
+        front = EGO_REAR_AXLE_TO_CENTRE + EGO_LWH[0] / 2
+        k_front = min(int(np.searchsorted(stations, front)), len(path) - 1)
+        self._in_junction = bool(inside[: k_front + 1][np.asarray(stations[: k_front + 1]) >= -1.0].any())
+        if self._in_junction or not np.any(inside):
             return None
         k_in = int(np.argmax(inside))
         k_out = k_in + int(np.argmin(inside[k_in:])) if not inside[-1] else len(path) - 1
@@ -316,7 +336,6 @@ class ExpertAgent:
         conflict = path[k_in : k_out + 1 : 2]
         v = world.ego.speed
         a_max = self.config.max_accel
-        front = EGO_REAR_AXLE_TO_CENTRE + EGO_LWH[0] / 2
         d_in = max(s_in - front, 0.0)
         d_out = s_out + EGO_LWH[0]
         # Times to reach and to clear the conflict zone, accelerating from the current speed.

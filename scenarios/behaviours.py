@@ -40,7 +40,7 @@ class PathActor:
     def __post_init__(self) -> None:
         if self.lwh == (0.0, 0.0, 0.0):
             self.lwh = ACTOR_SIZE[self.kind]
-        self.set_path(self.path)
+        self.set_path(self.path, self.s)
 
     def set_path(self, path: np.ndarray, s: float = 0.0) -> None:
         self.path = resample_polyline(np.asarray(path, dtype=float), PATH_STEP)

@@ -502,10 +502,8 @@ def build_junction_left_turn(spec) -> Scene:  # noqa: ANN001
     speed = limit * spec.traffic.speed_factor
     gap = spec.param("oncoming_gap")
     headway = gap / max(speed, 1.0)
-    flows = [
-        FlowSpec(("o1", "i1", 0), headway, speed, destination="o3~", jitter=headway * 0.6),
-        FlowSpec(("o0", "i0", 0), headway * 2.5, speed, destination="o2~", jitter=headway),
-    ]
+    # One conflicting flow: highway-env does not regulate crossing flows against each other.
+    flows = [FlowSpec(("o1", "i1", 0), headway, speed, destination="o3~", jitter=headway * 0.6)]
     rng = scene_rng(spec)
     vehicles = [
         SpawnSpec(("o1", "i1", 0), float(s), speed, speed, destination="o3~")
@@ -535,7 +533,7 @@ def build_blocked_intersection(spec) -> Scene:  # noqa: ANN001
 SCENARIO_TYPES: dict[str, ScenarioType] = {
     t.name: t
     for t in [
-        ScenarioType("StaticCutIn", build_static_cut_in, {"trigger_distance": (6.0, 40.0, 18.0), "cut_speed": (2.0, 12.0, 6.0)}),
+        ScenarioType("StaticCutIn", build_static_cut_in, {"trigger_distance": (6.0, 40.0, 22.0), "cut_speed": (2.0, 12.0, 6.0)}),
         ScenarioType("HighwayCutIn", build_highway_cut_in, {"trigger_distance": (5.0, 60.0, 25.0), "speed_diff": (-8.0, 8.0, 0.0)}),
         ScenarioType("HardBreakRoute", build_hard_break, {"trigger_time": (4.0, 30.0, 14.0), "decel": (3.0, 9.0, 6.0)}),
         ScenarioType("HazardAtSideLane", build_hazard_side_lane, {"bicycle_speed": (1.0, 6.0, 3.0), "timeout": (30.0, 180.0, 120.0)}),
