@@ -28,13 +28,10 @@ from eval.scoring import SuiteSummary
 from scenarios.library import build
 from scenarios.schema import ScenarioSpec
 from sim.scene import Scene
-from sim.simulation import Simulation
-from sim.tracker import PIDTracker, reframe_waypoints
-from sim.types import AGENT_HZ, SIM_HZ, Observation, Plan, WorldState
+from sim.closed_loop import ClosedLoop
+from sim.types import Observation, Plan, WorldState
 
 logger = logging.getLogger(__name__)
-
-TICKS_PER_PLAN = SIM_HZ // AGENT_HZ
 
 
 @dataclass(frozen=True)
@@ -157,9 +154,14 @@ def drive(job: RouteJob) -> RouteOutcome:
     monitor = RouteMonitor(scene.route, scene.map, meta)
     crash: str | None = None
     error: str | None = None
-    sim = Simulation(scene)
+
+    def on_tick(world: WorldState) -> bool:
+        monitor.update(world)
+        return monitor.done
+
+    loop = ClosedLoop(scene, on_tick)
     try:
-        world = sim.reset()
+        world = loop.reset()
         try:
             agent = job.agent_factory()
             agent.reset(
@@ -174,29 +176,21 @@ def drive(job: RouteJob) -> RouteOutcome:
             observer = ObservationBuilder(agent, scene, sensor_seed)
         except Exception:  # noqa: BLE001 - any agent failure is the agent's
             crash, error = "Agent crashed", traceback.format_exc(limit=8)
-        tracker = PIDTracker()
-        plan: Plan | None = None
-        planned_at = world.ego
-        while crash is None and not monitor.done:
-            if world.tick % TICKS_PER_PLAN == 0:
-                try:
-                    plan = agent.act(observer.observe(world))
-                    if not _plan_is_finite(plan):
-                        raise ValueError("the agent returned NaN or infinite values")
-                except Exception:  # noqa: BLE001
-                    crash, error = "Agent crashed", traceback.format_exc(limit=8)
-                    break
-                planned_at = world.ego
-            assert plan is not None
-            control = plan.control or tracker.track(reframe_waypoints(plan.waypoints, planned_at, world.ego), world.ego)
-            world = sim.step(control)
-            monitor.update(world)
+        while crash is None and not loop.done:
+            try:
+                plan = agent.act(observer.observe(world))
+                if not _plan_is_finite(plan):
+                    raise ValueError("the agent returned NaN or infinite values")
+            except Exception:  # noqa: BLE001
+                crash, error = "Agent crashed", traceback.format_exc(limit=8)
+                break
+            world = loop.advance(plan)
             if time.perf_counter() - start > job.wall_budget:
                 crash, error = "Simulation crashed", f"wall-clock budget of {job.wall_budget:.0f} s exceeded"
     except Exception:  # noqa: BLE001 - a failure of ours, not the agent's
         crash, error = "Simulation crashed", traceback.format_exc(limit=8)
     finally:
-        sim.close()
+        loop.close()
     wall = time.perf_counter() - start
     record = monitor.finish(duration_system=round(wall, 3), crash_reason=crash)
     if error is not None:
@@ -246,7 +240,9 @@ def _execute(jobs: Sequence[RouteJob], workers: int) -> Iterable[RouteOutcome]:
             yield _drive_safely(job)
         return
     # One route per task; fresh worker processes (spawn) keep one simulator per process.
-    with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn"), max_tasks_per_child=1) as pool:
+    with ProcessPoolExecutor(
+        max_workers=workers, mp_context=get_context("spawn"), max_tasks_per_child=1
+    ) as pool:
         pending: set[Future] = {pool.submit(_drive_safely, job) for job in jobs}
         while pending:
             finished, pending = wait(pending, return_when=FIRST_COMPLETED)

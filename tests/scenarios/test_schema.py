@@ -1,0 +1,69 @@
+"""Scenario and suite files: valid ones load, bad ones get a one-line error naming file and field."""
+
+from pathlib import Path
+
+import pytest
+
+from scenarios.library import SCENARIO_TYPES
+from scenarios.schema import ScenarioFileError, load_scenario, load_suite
+
+SUITES = Path(__file__).resolve().parents[2] / "scenarios" / "suites"
+
+
+def write(tmp_path: Path, text: str) -> Path:
+    path = tmp_path / "s.toml"
+    path.write_text(text)
+    return path
+
+
+def error_of(path: Path) -> str:
+    with pytest.raises(ScenarioFileError) as info:
+        load_suite(path)
+    message = str(info.value)
+    assert "\n" not in message and str(path) in message
+    return message
+
+
+def test_shipped_suites_load():
+    dev10 = load_suite(SUITES / "dev10.toml")
+    assert [r.route_id for r in dev10.routes] == ["3514", "3255", "26405", "25381", "25378", "25424", "2091", "27494", "17569"]
+    assert len(load_suite(SUITES / "smoke.toml").routes) == 2
+    base = load_suite(SUITES / "base.toml")
+    highway_types = [t for t, spec in SCENARIO_TYPES.items() if spec.backend == "highway"]
+    assert len(base.routes) == 5 * len(highway_types)
+
+
+def test_unknown_type_lists_the_allowed_ones(tmp_path):
+    message = error_of(write(tmp_path, 'route_id = "a"\ntype = "Teleport"\n'))
+    assert "type" in message and "StaticCutIn" in message
+
+
+def test_out_of_range_parameter(tmp_path):
+    message = error_of(write(tmp_path, 'route_id = "a"\ntype = "StaticCutIn"\nparams = { cut_speed = 99.0 }\n'))
+    assert "params.cut_speed" in message and "2.0..12.0" in message
+
+
+def test_parameter_of_another_type(tmp_path):
+    message = error_of(write(tmp_path, 'route_id = "a"\ntype = "StaticCutIn"\nparams = { decel = 5.0 }\n'))
+    assert "params.decel" in message and "cut_speed" in message
+
+
+def test_unknown_field_and_bad_weather(tmp_path):
+    assert "colour" in error_of(write(tmp_path, 'route_id = "a"\ntype = "StaticCutIn"\ncolour = 1\n'))
+    message = error_of(write(tmp_path, 'route_id = "a"\ntype = "StaticCutIn"\nweather = { kind = "snow" }\n'))
+    assert "weather.kind" in message and "'fog'" in message
+
+
+def test_malformed_toml_and_missing_file(tmp_path):
+    assert "not valid TOML" in error_of(write(tmp_path, "route_id = \n"))
+    assert "no such file" in error_of(tmp_path / "absent.toml")
+
+
+def test_duplicate_route_ids(tmp_path):
+    text = '[[routes]]\nroute_id = "a"\ntype = "StaticCutIn"\n[[routes]]\nroute_id = "a"\ntype = "HardBreakRoute"\nname = "x"\n'
+    assert "duplicate route_id a" in error_of(write(tmp_path, 'name = "s"\n' + text))
+
+
+def test_single_scenario_file(tmp_path):
+    spec = load_scenario(write(tmp_path, 'route_id = "a"\ntype = "HardBreakRoute"\nparams = { decel = 8.0 }\n'))
+    assert spec.param("decel") == 8.0 and spec.param("trigger_time") == SCENARIO_TYPES["HardBreakRoute"].params["trigger_time"][2]
