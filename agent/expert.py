@@ -68,7 +68,9 @@ class ExpertAgent:
     privileged = True
     uses_sensors = False
 
-    def __init__(self, config: ExpertConfig = ExpertConfig(), params: BicycleParams = BicycleParams()) -> None:
+    def __init__(
+        self, config: ExpertConfig = ExpertConfig(), params: BicycleParams = BicycleParams()
+    ) -> None:
         self.config = config
         self.params = params
 
@@ -192,7 +194,9 @@ class ExpertAgent:
     def _beside_stationary_vehicles(self, world: WorldState) -> bool:
         """Two or more stopped vehicles just beside our lane within 35 m ahead."""
         a = world.actors
-        stopped = np.flatnonzero(np.isin(a.kind, [int(ActorKind.CAR), int(ActorKind.TRUCK), int(ActorKind.BUS)]) & (a.speed < 0.3))
+        stopped = np.flatnonzero(
+            np.isin(a.kind, [int(ActorKind.CAR), int(ActorKind.TRUCK), int(ActorKind.BUS)]) & (a.speed < 0.3)
+        )
         if len(stopped) < 2:
             return False
         near = stopped[np.linalg.norm(a.xyz[stopped, :2] - world.ego.xy, axis=1) < 45.0]
@@ -206,10 +210,14 @@ class ExpertAgent:
     def route_speed(self) -> float:
         return float(self.map.lanes[int(self.route.lanes[self._index])].speed_limit)
 
-    def _free_side(self, world: WorldState, s_ego: float, prefer_right: bool = False, same_direction_only: bool = False) -> float | None:
+    def _free_side(
+        self, world: WorldState, s_ego: float, prefer_right: bool = False, same_direction_only: bool = False
+    ) -> float | None:
         """Offset to a neighbouring lane (same direction first, then the oncoming one)."""
         lane = self.map.lanes[int(self.route.lanes[self._index])]
-        sides = [(lane.right, -1.0), (lane.left, 1.0)] if prefer_right else [(lane.left, 1.0), (lane.right, -1.0)]
+        sides = (
+            [(lane.right, -1.0), (lane.left, 1.0)] if prefer_right else [(lane.left, 1.0), (lane.right, -1.0)]
+        )
         for neighbour, sign in sides:
             if neighbour is not None and self.map.lanes[neighbour].kind == LaneKind.DRIVING:
                 return sign * lane.width
@@ -264,14 +272,18 @@ class ExpertAgent:
         return int(ev[np.argmax(behind)]) if np.any(behind) else None
 
     # ------------------------------------------------------------------ obstacles
-    def _obstacles(self, world: WorldState, path: np.ndarray, stations: np.ndarray, predict: bool = True) -> list[_Obstacle]:
+    def _obstacles(
+        self, world: WorldState, path: np.ndarray, stations: np.ndarray, predict: bool = True
+    ) -> list[_Obstacle]:
         """Bodies in the path corridor now or by constant-velocity prediction."""
         a = world.actors
         out: list[_Obstacle] = []
         if len(a) == 0:
             return out
         ego_front = EGO_LWH[0] / 2 + EGO_REAR_AXLE_TO_CENTRE
-        near = np.flatnonzero(np.linalg.norm(a.xyz[:, :2] - world.ego.xy, axis=1) < self.config.horizon + 10.0)
+        near = np.flatnonzero(
+            np.linalg.norm(a.xyz[:, :2] - world.ego.xy, axis=1) < self.config.horizon + 10.0
+        )
         seg = np.diff(path, axis=0)
         seg_h = np.arctan2(seg[:, 1], seg[:, 0])
         seg_h = np.append(seg_h, seg_h[-1])
@@ -308,7 +320,9 @@ class ExpertAgent:
                 break
         return out
 
-    def _give_way(self, world: WorldState, path: np.ndarray, stations: np.ndarray, s_ego: float) -> list[_Obstacle]:
+    def _give_way(
+        self, world: WorldState, path: np.ndarray, stations: np.ndarray, s_ego: float
+    ) -> list[_Obstacle]:
         """Virtual stops: junction gap acceptance and leaving a parking space."""
         out = []
         stop = self._junction_stop(world, path, stations)
@@ -355,7 +369,12 @@ class ExpertAgent:
     def _parking_stop(self, world: WorldState, s_ego: float) -> float | None:
         lane = self.map.lanes[int(self.route.lanes[self._index])]
         start_lane = self.map.lanes[int(self.route.lanes[0])]
-        if start_lane.kind != LaneKind.PARKING or world.ego.speed > 1.0 or s_ego > 25.0 or lane.kind == LaneKind.JUNCTION:
+        if (
+            start_lane.kind != LaneKind.PARKING
+            or world.ego.speed > 1.0
+            or s_ego > 25.0
+            or lane.kind == LaneKind.JUNCTION
+        ):
             return None
         a = world.actors
         moving = np.flatnonzero(a.speed > 0.5)
@@ -372,7 +391,9 @@ class ExpertAgent:
         """Per path point: the speed limit, capped by curvature, with braking distance to curves."""
         d1 = np.gradient(path, axis=0)
         d2 = np.gradient(d1, axis=0)
-        curvature = np.abs(d1[:, 0] * d2[:, 1] - d1[:, 1] * d2[:, 0]) / np.maximum(np.linalg.norm(d1, axis=1) ** 3, 1e-6)
+        curvature = np.abs(d1[:, 0] * d2[:, 1] - d1[:, 1] * d2[:, 0]) / np.maximum(
+            np.linalg.norm(d1, axis=1) ** 3, 1e-6
+        )
         curvature = np.convolve(curvature, np.ones(5) / 5, mode="same")
         v = np.minimum(limits, np.sqrt(self.config.lat_accel / np.maximum(curvature, 1e-4)))
         # Look ahead: v at a point must allow slowing down to any later point at comfort decel.
@@ -406,7 +427,15 @@ class ExpertAgent:
             self._accel = float(np.clip(accel, self._accel - step, self._accel + step))
         return self._accel
 
-    def _rollout(self, v: float, accel: float, target: np.ndarray, obstacles: list[_Obstacle], path: np.ndarray, stations: np.ndarray) -> np.ndarray:
+    def _rollout(
+        self,
+        v: float,
+        accel: float,
+        target: np.ndarray,
+        obstacles: list[_Obstacle],
+        path: np.ndarray,
+        stations: np.ndarray,
+    ) -> np.ndarray:
         """Positions at 0.5 s steps for the next 3 s, re-evaluating IDM as the obstacles advance."""
         s = 0.0
         out = []

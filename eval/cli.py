@@ -43,7 +43,9 @@ def _route_filter(suite: SuiteSpec, routes: str | None) -> list:
     known = {s.route_id for s in specs}
     unknown = [r for r in wanted if r not in known]
     if unknown:
-        raise UsageError(f"--routes: unknown route id {', '.join(unknown)}; the suite has {', '.join(sorted(known))}")
+        raise UsageError(
+            f"--routes: unknown route id {', '.join(unknown)}; the suite has {', '.join(sorted(known))}"
+        )
     return [s for s in specs if s.route_id in wanted]
 
 
@@ -54,7 +56,9 @@ def _progress(outcomes: Iterable, total: int) -> Iterable:
     for outcome in bar:
         if outcome.record is not None:
             scores = outcome.record["scores"]
-            bar.set_postfix_str(f"{outcome.route_id}: {outcome.record['status']} DS {scores['score_composed']:.1f}")
+            bar.set_postfix_str(
+                f"{outcome.route_id}: {outcome.record['status']} DS {scores['score_composed']:.1f}"
+            )
         yield outcome
 
 
@@ -68,7 +72,9 @@ def cmd_drive(args: argparse.Namespace) -> int:
     factory = functools.partial(make_agent, args.agent, args.checkpoint)
     seed = suite.seed if args.seed is None else args.seed
     jobs = [
-        RouteJob(index=i, spec=spec, suite_seed=seed, repetition=0, run_dir=Path(args.out), agent_factory=factory)
+        RouteJob(
+            index=i, spec=spec, suite_seed=seed, repetition=0, run_dir=Path(args.out), agent_factory=factory
+        )
         for i, spec in enumerate(specs)
     ]
     summary = run_suite(jobs, Path(args.out), workers=args.workers, progress=_progress)
@@ -91,7 +97,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     sub = parser.add_subparsers(dest="command", required=True)
     drive = sub.add_parser("drive", help="closed-loop evaluation of an agent over a suite")
-    drive.add_argument("--agent", required=True, help="expert, stop, constant-velocity, sparcad, camera-only or module:Class")
+    drive.add_argument(
+        "--agent", required=True, help="expert, stop, constant-velocity, sparcad, camera-only or module:Class"
+    )
     drive.add_argument("--checkpoint", default=None, help="checkpoint file for learned agents")
     drive.add_argument("--suite", required=True, help="dev10, smoke, base, or a suite / scenario TOML file")
     drive.add_argument("--out", required=True, help="run directory (rerunning into it resumes)")
@@ -107,7 +115,9 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
-    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    logging.basicConfig(
+        level=logging.DEBUG if args.verbose else logging.WARNING, format="%(levelname)s %(name)s: %(message)s"
+    )
     if getattr(args, "workers", 1) < 1:
         print("sparc-sim: error: --workers must be at least 1", file=sys.stderr)
         return EXIT_BAD_INPUT

@@ -1,6 +1,7 @@
 """`sparc_sim/ClosedLoop-v0`: the gymnasium Env wired to scenarios and Bench2Drive monitors.
 
     import gymnasium as gym
+    import sim  # registers the Env
     env = gym.make("sparc_sim/ClosedLoop-v0", scenario="scenarios/files/cut_in.toml")
 
 `scenario` is a scenario TOML file or a scenario type name (default: HardBreakRoute); each reset
@@ -11,16 +12,12 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import gymnasium as gym
-
 from eval.infractions import RouteMeta, default_save_name
 from eval.monitors import RouteMonitor
 from scenarios.library import build
 from scenarios.schema import ScenarioSpec, load_scenario
 from sim.env import ClosedLoopEnv
 from sim.scene import Scene
-
-ENV_ID = "sparc_sim/ClosedLoop-v0"
 
 
 def _spec(scenario: str) -> ScenarioSpec:
@@ -50,9 +47,3 @@ def make_closed_loop_env(scenario: str = "HardBreakRoute") -> ClosedLoopEnv:
         return build(spec.model_copy(update={"seed": seed}))
 
     return ClosedLoopEnv(scene_factory, _monitor)
-
-
-def register_envs() -> None:
-    """Entry point of the `gymnasium.envs` plugin group (pyproject.toml)."""
-    if ENV_ID not in gym.registry:
-        gym.register(id=ENV_ID, entry_point="eval.gym_env:make_closed_loop_env", max_episode_steps=2000)

@@ -27,8 +27,8 @@ from eval.results import load_records, write_metric_info, write_outputs, write_r
 from eval.scoring import SuiteSummary
 from scenarios.library import build
 from scenarios.schema import ScenarioSpec
-from sim.scene import Scene
 from sim.closed_loop import ClosedLoop
+from sim.scene import Scene
 from sim.types import Observation, Plan, WorldState
 
 logger = logging.getLogger(__name__)

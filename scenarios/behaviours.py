@@ -206,7 +206,9 @@ class CutIn(_Base):
         a = self.actor
         if self.triggered_at is None:
             x, y, _ = a.pose()
-            actor_s = float(self.route.stations[self.route.nearest_index(np.array([x, y]), 0, len(self.route.waypoints))])
+            actor_s = float(
+                self.route.stations[self.route.nearest_index(np.array([x, y]), 0, len(self.route.waypoints))]
+            )
             if actor_s - ego_station(self.route, world) <= self.trigger_distance:
                 self.triggered_at = world.time
                 a.set_path(lane_change_path(a.path, a.s, self.target_path, self.change_length), 0.0)
@@ -224,7 +226,9 @@ class HardBrake(_Base):
     """A lead car ahead of the ego brakes at `decel` when the ego is within `trigger_distance` of it,
     stands for `stop_time` seconds, then drives on."""
 
-    def __init__(self, actor: PathActor, trigger_distance: float, decel: float, stop_time: float = 4.0) -> None:
+    def __init__(
+        self, actor: PathActor, trigger_distance: float, decel: float, stop_time: float = 4.0
+    ) -> None:
         super().__init__()
         self.actor = actor
         self.trigger_distance = trigger_distance
@@ -257,7 +261,9 @@ class CrossingPedestrian(_Base):
     """A pedestrian waits at the start of its path and walks it once the ego is within
     `trigger_distance` (straight-line distance from the ego to the crossing point)."""
 
-    def __init__(self, actor: PathActor, crossing_point: np.ndarray, trigger_distance: float, speed: float) -> None:
+    def __init__(
+        self, actor: PathActor, crossing_point: np.ndarray, trigger_distance: float, speed: float
+    ) -> None:
         super().__init__()
         self.actor = actor
         self.crossing_point = crossing_point
@@ -267,7 +273,10 @@ class CrossingPedestrian(_Base):
 
     def step(self, world: WorldState, dt: float) -> list[PlacedActor]:
         a = self.actor
-        if self.triggered_at is None and np.linalg.norm(world.ego.box_centre - self.crossing_point) <= self.trigger_distance:
+        if (
+            self.triggered_at is None
+            and np.linalg.norm(world.ego.box_centre - self.crossing_point) <= self.trigger_distance
+        ):
             self.triggered_at = world.time
             a.target_v = self.speed
         if dt > 0:
@@ -347,7 +356,9 @@ class OvertakeZone(_Base):
 
     def step(self, world: WorldState, dt: float) -> list[PlacedActor]:
         s = ego_station(self.route, world)
-        self._allowed = self.opposite_lane and self.s_start - self.allow_before <= s <= self.s_end + self.allow_after
+        self._allowed = (
+            self.opposite_lane and self.s_start - self.allow_before <= s <= self.s_end + self.allow_after
+        )
         if self.reached_at is None and s >= self.s_start - 15.0:
             self.reached_at = world.time
         if self.reached_at is not None and not self.timed_out and s < self.s_end:
@@ -367,7 +378,14 @@ class Blocker(_Base):
     """A vehicle stopped on the ego's path; it drives off once the ego has waited behind it
     (stopped within `wait_distance` for `wait_time` seconds) or after `max_block` seconds."""
 
-    def __init__(self, actor: PathActor, release_speed: float, wait_distance: float = 15.0, wait_time: float = 3.0, max_block: float = 40.0) -> None:
+    def __init__(
+        self,
+        actor: PathActor,
+        release_speed: float,
+        wait_distance: float = 15.0,
+        wait_time: float = 3.0,
+        max_block: float = 40.0,
+    ) -> None:
         super().__init__()
         self.actor = actor
         self.release_speed = release_speed

@@ -9,6 +9,7 @@ from __future__ import annotations
 import zlib
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -24,10 +25,21 @@ from scenarios.behaviours import (
     StaticProps,
 )
 from sim.backends.base import FlowSpec, PlacedActor, SpawnSpec, TrafficSpec
-from sim.roads import RoadLayout, Section, corridor, four_way_junction, highway_with_exit, highway_with_merge
+from sim.roads import (
+    MapData,
+    RoadLayout,
+    Section,
+    corridor,
+    four_way_junction,
+    highway_with_exit,
+    highway_with_merge,
+)
 from sim.route import Leg, Route, build_route, lane_path
 from sim.scene import Behaviour, Scene
-from sim.types import ACTOR_SIZE, EGO_LWH, EGO_REAR_AXLE_TO_CENTRE, ActorKind, EgoState
+from sim.types import ACTOR_SIZE, EGO_LWH, EGO_REAR_AXLE_TO_CENTRE, ActorKind, EgoState, WorldState
+
+if TYPE_CHECKING:
+    from scenarios.schema import ScenarioSpec
 
 JAM_SPACING = 8.0  # m per vehicle per lane at density 1
 Key = tuple[str, str, int]
@@ -47,11 +59,11 @@ class ScenarioType:
 # helpers
 
 
-def scene_rng(spec) -> np.random.Generator:  # noqa: ANN001 - ScenarioSpec, imported lazily
+def scene_rng(spec: ScenarioSpec) -> np.random.Generator:
     return np.random.default_rng(np.random.SeedSequence([spec.seed, zlib.crc32(spec.route_id.encode())]))
 
 
-def _sections(spec, length: float) -> tuple[Section, ...]:  # noqa: ANN001
+def _sections(spec: ScenarioSpec, length: float) -> tuple[Section, ...]:
     radius = spec.road.curve_radius
     if radius is None:
         return (Section(length),)
@@ -60,13 +72,19 @@ def _sections(spec, length: float) -> tuple[Section, ...]:  # noqa: ANN001
     return (Section(third), Section(third, radius, angle), Section(third))
 
 
-def _lane_path_points(layout_map, keys: list[Key]) -> np.ndarray:  # noqa: ANN001
+def _lane_path_points(layout_map: MapData, keys: list[Key]) -> np.ndarray:
     pts = [layout_map.lanes[layout_map.lane_index[k]].points for k in keys]
     return np.concatenate(pts)
 
 
 def _keys_along(layout: RoadLayout, index: int, backward: bool = False, prefix: str = "c") -> list[Key]:
-    nodes = sorted({s.start_node for s in layout.specs if s.start_node.startswith(prefix) and not s.start_node.endswith("~")})
+    nodes = sorted(
+        {
+            s.start_node
+            for s in layout.specs
+            if s.start_node.startswith(prefix) and not s.start_node.endswith("~")
+        }
+    )
     count = len(nodes)
     if backward:
         return [(f"{prefix}{k + 1}~", f"{prefix}{k}~", index) for k in reversed(range(count))]
@@ -112,12 +130,12 @@ def _fill_lane(
     return out
 
 
-def _lengths(layout_map, keys: list[Key]) -> list[float]:  # noqa: ANN001
+def _lengths(layout_map: MapData, keys: list[Key]) -> list[float]:
     return [layout_map.lanes[layout_map.lane_index[k]].length for k in keys]
 
 
 def _scene(
-    spec,  # noqa: ANN001
+    spec: ScenarioSpec,
     layout: RoadLayout,
     route: Route,
     ego: EgoState,
@@ -144,7 +162,9 @@ def _scene(
     )
 
 
-def _props_along(path: np.ndarray, stations: np.ndarray, ids: list[int], kind: ActorKind, lateral: float = 0.0) -> list[PlacedActor]:
+def _props_along(
+    path: np.ndarray, stations: np.ndarray, ids: list[int], kind: ActorKind, lateral: float = 0.0
+) -> list[PlacedActor]:
     seg = np.linalg.norm(np.diff(path, axis=0), axis=1)
     s_path = np.concatenate([[0.0], np.cumsum(seg)])
     out = []
@@ -155,7 +175,11 @@ def _props_along(path: np.ndarray, stations: np.ndarray, ids: list[int], kind: A
         d = path[i] - path[i - 1]
         yaw = float(np.arctan2(d[1], d[0]))
         nx, ny = -np.sin(yaw), np.cos(yaw)
-        out.append(PlacedActor(actor_id, kind, float(x + lateral * nx), float(y + lateral * ny), yaw, 0.0, ACTOR_SIZE[kind]))
+        out.append(
+            PlacedActor(
+                actor_id, kind, float(x + lateral * nx), float(y + lateral * ny), yaw, 0.0, ACTOR_SIZE[kind]
+            )
+        )
     return out
 
 
@@ -163,7 +187,14 @@ def _props_along(path: np.ndarray, stations: np.ndarray, ids: list[int], kind: A
 # corridor scenarios
 
 
-def _corridor_layout(spec, default_lanes: int, default_speed: float, length: float, backward: int = 0, parking: bool = False) -> RoadLayout:  # noqa: ANN001
+def _corridor_layout(
+    spec: ScenarioSpec,
+    default_lanes: int,
+    default_speed: float,
+    length: float,
+    backward: int = 0,
+    parking: bool = False,
+) -> RoadLayout:
     return corridor(
         spec.route_id,
         _sections(spec, length),
@@ -175,7 +206,7 @@ def _corridor_layout(spec, default_lanes: int, default_speed: float, length: flo
     )
 
 
-def build_static_cut_in(spec) -> Scene:  # noqa: ANN001
+def build_static_cut_in(spec: ScenarioSpec) -> Scene:
     rng = scene_rng(spec)
     length = spec.road.length or 220.0
     layout = _corridor_layout(spec, 2, 13.9, length + 20)
@@ -188,24 +219,53 @@ def build_static_cut_in(spec) -> Scene:  # noqa: ANN001
     queue_keys = _keys_along(layout, queue_lane)
     queue_path = _lane_path_points(m, queue_keys)
     ego_path = _lane_path_points(m, _keys_along(layout, ego_lane))
-    cut_s = float(rng.uniform(100.0, 130.0))
+    cut_s = float(rng.uniform(0.45, 0.6) * length)
     behaviours: list[Behaviour] = []
     queue = [cut_s - 16.0, cut_s - 8.0, cut_s + 8.0, cut_s + 16.0]
     behaviours.append(StaticProps(_props_along(queue_path, np.array(queue), [11, 12, 13, 14], ActorKind.CAR)))
     cutter = PathActor(1, ActorKind.CAR, queue_path, s=cut_s, v=0.0, target_v=0.0)
     behaviours.append(
-        CutIn(cutter, route, ego_path, spec.param("trigger_distance") * spec.trigger_scale, spec.param("cut_speed"))
+        CutIn(
+            cutter,
+            route,
+            ego_path,
+            spec.param("trigger_distance") * spec.trigger_scale,
+            spec.param("cut_speed"),
+        )
     )
     speed = (spec.road.speed_limit or 13.9) * spec.traffic.speed_factor
-    vehicles = _fill_lane(rng, _keys_along(layout, ego_lane), _lengths(m, _keys_along(layout, ego_lane)), spec.traffic.density * 0.5, speed, [(0.0, 60.0)])
-    return _scene(spec, layout, route, ego, TrafficSpec(tuple(vehicles), spec.seed, lane_change=False), behaviours, spec.road.speed_limit or 13.9)
+    vehicles = _fill_lane(
+        rng,
+        _keys_along(layout, ego_lane),
+        _lengths(m, _keys_along(layout, ego_lane)),
+        spec.traffic.density * 0.5,
+        speed,
+        [(0.0, 60.0)],
+    )
+    return _scene(
+        spec,
+        layout,
+        route,
+        ego,
+        TrafficSpec(tuple(vehicles), spec.seed, lane_change=False),
+        behaviours,
+        spec.road.speed_limit or 13.9,
+    )
 
 
-def build_highway_cut_in(spec) -> Scene:  # noqa: ANN001
+def build_highway_cut_in(spec: ScenarioSpec) -> Scene:
     rng = scene_rng(spec)
     lanes = spec.road.lanes or 2
     limit = spec.road.speed_limit or 22.0
-    layout = highway_with_merge(spec.route_id, 150.0, 90.0, 150.0, lanes=lanes, lane_width=max(spec.road.lane_width, 3.5), speed_limit=limit)
+    layout = highway_with_merge(
+        spec.route_id,
+        150.0,
+        90.0,
+        150.0,
+        lanes=lanes,
+        lane_width=max(spec.road.lane_width, 3.5),
+        speed_limit=limit,
+    )
     m = layout.map_data()
     right = lanes - 1
     keys = [("c0", "c1", right), ("c1", "c2", right), ("c2", "c3", right)]
@@ -215,7 +275,13 @@ def build_highway_cut_in(spec) -> Scene:  # noqa: ANN001
     ego_lane_path = _lane_path_points(m, keys)
     merger = PathActor(1, ActorKind.CAR, ramp, s=20.0, v=0.0, target_v=0.0)
     behaviours: list[Behaviour] = [
-        _RampMerge(merger, route, ego_lane_path, spec.param("trigger_distance") * spec.trigger_scale, limit * 0.8 + spec.param("speed_diff"))
+        _RampMerge(
+            merger,
+            route,
+            ego_lane_path,
+            spec.param("trigger_distance") * spec.trigger_scale,
+            limit * 0.8 + spec.param("speed_diff"),
+        )
     ]
     speed = limit * spec.traffic.speed_factor
     vehicles = []
@@ -229,7 +295,7 @@ class _RampMerge(CutIn):
     """HighwayCutIn: the merging car waits on the ramp and is released so that it reaches the merge
     point just ahead of the ego; then it changes into the ego's lane."""
 
-    def step(self, world, dt):  # noqa: ANN001, ANN201
+    def step(self, world: WorldState, dt: float) -> list[PlacedActor]:
         a = self.actor
         if self.triggered_at is None:
             ego_s = float(np.linalg.norm(world.ego.xy - self.route.waypoints[0]))
@@ -252,7 +318,7 @@ def _blend_to(actor: PathActor, target: np.ndarray, length: float) -> np.ndarray
     return lane_change_path(actor.path, actor.s, target, length)
 
 
-def build_hard_break(spec) -> Scene:  # noqa: ANN001
+def build_hard_break(spec: ScenarioSpec) -> Scene:
     rng = scene_rng(spec)
     length = spec.road.length or 250.0
     limit = spec.road.speed_limit or 16.7
@@ -271,24 +337,34 @@ def build_hard_break(spec) -> Scene:  # noqa: ANN001
     vehicles = []
     for lane in range(lanes - 1):
         lk = _keys_along(layout, lane)
-        vehicles += _fill_lane(rng, lk, _lengths(m, lk), spec.traffic.density, limit * spec.traffic.speed_factor, [])
-    return _scene(spec, layout, route, ego, TrafficSpec(tuple(vehicles), spec.seed, lane_change=False), behaviours, limit)
+        vehicles += _fill_lane(
+            rng, lk, _lengths(m, lk), spec.traffic.density, limit * spec.traffic.speed_factor, []
+        )
+    return _scene(
+        spec,
+        layout,
+        route,
+        ego,
+        TrafficSpec(tuple(vehicles), spec.seed, lane_change=False),
+        behaviours,
+        limit,
+    )
 
 
 class _TimedHardBrake(HardBrake):
     """HardBreakRoute: the lead car brakes at a given time after the start."""
 
     def __init__(self, actor: PathActor, trigger_time: float, decel: float) -> None:
-        super().__init__(actor, trigger_distance=-1.0, decel=decel)
+        super().__init__(actor, trigger_distance=-1.0, decel=decel, stop_time=2.5)
         self.trigger_time = trigger_time
 
-    def step(self, world, dt):  # noqa: ANN001, ANN201
+    def step(self, world: WorldState, dt: float) -> list[PlacedActor]:
         if self.triggered_at is None and world.time >= self.trigger_time:
             self.trigger_distance = np.inf
         return super().step(world, dt)
 
 
-def build_hazard_side_lane(spec, two_ways: bool = False) -> Scene:  # noqa: ANN001
+def build_hazard_side_lane(spec: ScenarioSpec, two_ways: bool = False) -> Scene:
     rng = scene_rng(spec)
     length = spec.road.length or 240.0
     limit = spec.road.speed_limit or 13.9
@@ -311,10 +387,20 @@ def build_hazard_side_lane(spec, two_ways: bool = False) -> Scene:  # noqa: ANN0
     ]
     behaviours: list[Behaviour] = [
         FollowPath(cyclists),
-        OvertakeZone(route, s0 - 5.0, s0 + 60.0 + speed * 20, timeout=spec.param("timeout"), opposite_lane=two_ways),
+        OvertakeZone(
+            route, s0 - 5.0, s0 + 60.0 + speed * 20, timeout=spec.param("timeout"), opposite_lane=two_ways
+        ),
     ]
     vehicles, flows = _side_traffic(spec, rng, layout, m, lanes, two_ways, limit)
-    return _scene(spec, layout, route, ego, TrafficSpec(tuple(vehicles), spec.seed, flows=tuple(flows)), behaviours, limit)
+    return _scene(
+        spec,
+        layout,
+        route,
+        ego,
+        TrafficSpec(tuple(vehicles), spec.seed, flows=tuple(flows)),
+        behaviours,
+        limit,
+    )
 
 
 def _normals(path: np.ndarray) -> np.ndarray:
@@ -323,7 +409,15 @@ def _normals(path: np.ndarray) -> np.ndarray:
     return np.stack([-np.sin(h), np.cos(h)], axis=1)
 
 
-def _side_traffic(spec, rng, layout, m, lanes, two_ways, limit):  # noqa: ANN001, ANN202
+def _side_traffic(
+    spec: ScenarioSpec,
+    rng: np.random.Generator,
+    layout: RoadLayout,
+    m: MapData,
+    lanes: int,
+    two_ways: bool,
+    limit: float,
+) -> tuple[list[SpawnSpec], list[FlowSpec]]:
     """Traffic beside an obstacle: the oncoming lane (two-way) or the other same-direction lanes."""
     speed = limit * spec.traffic.speed_factor
     vehicles: list[SpawnSpec] = []
@@ -348,7 +442,7 @@ def _side_traffic(spec, rng, layout, m, lanes, two_ways, limit):  # noqa: ANN001
     return vehicles, flows
 
 
-def build_construction_two_ways(spec) -> Scene:  # noqa: ANN001
+def build_construction_two_ways(spec: ScenarioSpec) -> Scene:
     rng = scene_rng(spec)
     length = spec.road.length or 250.0
     limit = spec.road.speed_limit or 11.1
@@ -371,10 +465,18 @@ def build_construction_two_ways(spec) -> Scene:  # noqa: ANN001
         OvertakeZone(route, s0 - 3.0, s0 + zone + 3.0, timeout=spec.param("timeout"), opposite_lane=True),
     ]
     vehicles, flows = _side_traffic(spec, rng, layout, m, 1, True, limit)
-    return _scene(spec, layout, route, ego, TrafficSpec(tuple(vehicles), spec.seed, flows=tuple(flows)), behaviours, limit)
+    return _scene(
+        spec,
+        layout,
+        route,
+        ego,
+        TrafficSpec(tuple(vehicles), spec.seed, flows=tuple(flows)),
+        behaviours,
+        limit,
+    )
 
 
-def build_parking_exit(spec) -> Scene:  # noqa: ANN001
+def build_parking_exit(spec: ScenarioSpec) -> Scene:
     rng = scene_rng(spec)
     length = spec.road.length or 160.0
     limit = spec.road.speed_limit or 11.1
@@ -384,7 +486,9 @@ def build_parking_exit(spec) -> Scene:  # noqa: ANN001
     park_keys = _keys_along(layout, lanes)
     drive_keys = _keys_along(layout, lanes - 1)
     start_s = 30.0
-    legs = [Leg(m.lane_index[park_keys[0]], start_s - EGO_REAR_AXLE_TO_CENTRE, start_s + 1.0, change_length=11.0)]
+    legs = [
+        Leg(m.lane_index[park_keys[0]], start_s - EGO_REAR_AXLE_TO_CENTRE, start_s + 1.0, change_length=11.0)
+    ]
     legs += lane_path(m, [k for k in drive_keys], 0.0, None)
     legs[-1] = Leg(legs[-1].lane, legs[-1].s_from, min(legs[-1].s_to, length))
     route = build_route(m, spec.route_id, legs)
@@ -402,11 +506,21 @@ def build_parking_exit(spec) -> Scene:  # noqa: ANN001
     vehicles = []
     for lane in range(lanes):
         lk = _keys_along(layout, lane)
-        vehicles += _fill_lane(rng, lk, _lengths(m, lk), spec.traffic.density * 0.7, speed, [(start_s - 12.0, start_s + 10.0)])
-    return _scene(spec, layout, route, ego, TrafficSpec(tuple(vehicles), spec.seed, flows=tuple(flows)), [StaticProps(props)], limit)
+        vehicles += _fill_lane(
+            rng, lk, _lengths(m, lk), spec.traffic.density * 0.7, speed, [(start_s - 12.0, start_s + 10.0)]
+        )
+    return _scene(
+        spec,
+        layout,
+        route,
+        ego,
+        TrafficSpec(tuple(vehicles), spec.seed, flows=tuple(flows)),
+        [StaticProps(props)],
+        limit,
+    )
 
 
-def build_parking_crossing_pedestrian(spec) -> Scene:  # noqa: ANN001
+def build_parking_crossing_pedestrian(spec: ScenarioSpec) -> Scene:
     rng = scene_rng(spec)
     length = spec.road.length or 200.0
     limit = spec.road.speed_limit or 11.1
@@ -423,21 +537,31 @@ def build_parking_crossing_pedestrian(spec) -> Scene:  # noqa: ANN001
     props = _props_along(park_path, np.array(parked), list(range(11, 18)), ActorKind.CAR)
     path = _lane_path_points(m, keys)
     normals = _normals(park_path)
-    i = int(np.argmin(np.abs(np.concatenate([[0], np.cumsum(np.linalg.norm(np.diff(park_path, axis=0), axis=1))]) - s0)))
+    i = int(
+        np.argmin(
+            np.abs(np.concatenate([[0], np.cumsum(np.linalg.norm(np.diff(park_path, axis=0), axis=1))]) - s0)
+        )
+    )
     start = park_path[i] - normals[i] * (spec.road.lane_width / 2 + 1.0)
     end = park_path[i] + normals[i] * (spec.road.lane_width * 3.0)
-    ped = PathActor(1, ActorKind.PEDESTRIAN, np.stack([start, end]), s=0.0, v=0.0, target_v=0.0, accel=2.0, keep_gap=False)
+    ped = PathActor(
+        1, ActorKind.PEDESTRIAN, np.stack([start, end]), s=0.0, v=0.0, target_v=0.0, accel=2.0, keep_gap=False
+    )
     crossing_point = path[int(np.argmin(np.linalg.norm(path - park_path[i], axis=1)))]
     behaviours: list[Behaviour] = [
         StaticProps(props),
-        CrossingPedestrian(ped, crossing_point, spec.param("trigger_distance") * spec.trigger_scale, spec.param("walk_speed")),
+        CrossingPedestrian(
+            ped, crossing_point, spec.param("trigger_distance") * spec.trigger_scale, spec.param("walk_speed")
+        ),
     ]
     back = _keys_along(layout, 0, backward=True)
-    vehicles = _fill_lane(rng, back, _lengths(m, back), spec.traffic.density * 0.5, limit * spec.traffic.speed_factor, [])
+    vehicles = _fill_lane(
+        rng, back, _lengths(m, back), spec.traffic.density * 0.5, limit * spec.traffic.speed_factor, []
+    )
     return _scene(spec, layout, route, ego, TrafficSpec(tuple(vehicles), spec.seed), behaviours, limit)
 
 
-def build_yield_to_emergency(spec) -> Scene:  # noqa: ANN001
+def build_yield_to_emergency(spec: ScenarioSpec) -> Scene:
     rng = scene_rng(spec)
     length = spec.road.length or 300.0
     limit = spec.road.speed_limit or 16.7
@@ -450,25 +574,48 @@ def build_yield_to_emergency(spec) -> Scene:  # noqa: ANN001
     ego = _ego_at(route, 0.0)
     path = _lane_path_points(m, keys)
     ev_speed = spec.param("ev_speed")
-    ev = PathActor(1, ActorKind.EMERGENCY, path, s=5.0, v=ev_speed * 0.6, target_v=ev_speed, accel=3.0, light_on=True)
+    ev = PathActor(
+        1, ActorKind.EMERGENCY, path, s=5.0, v=ev_speed * 0.6, target_v=ev_speed, accel=3.0, light_on=True
+    )
     behaviours: list[Behaviour] = [EmergencyApproach(ev, route, duration=spec.param("duration"))]
     vehicles = []
     for lane in range(lanes):
         if lane == ego_lane:
             continue
         lk = _keys_along(layout, lane)
-        vehicles += _fill_lane(rng, lk, _lengths(m, lk), spec.traffic.density * 0.6, limit * spec.traffic.speed_factor, [(40.0, 90.0)])
+        vehicles += _fill_lane(
+            rng,
+            lk,
+            _lengths(m, lk),
+            spec.traffic.density * 0.6,
+            limit * spec.traffic.speed_factor,
+            [(40.0, 90.0)],
+        )
     lk = _keys_along(layout, ego_lane)
-    vehicles += _fill_lane(rng, lk, _lengths(m, lk), spec.traffic.density * 0.4, limit * spec.traffic.speed_factor, [(0.0, 140.0)])
+    vehicles += _fill_lane(
+        rng,
+        lk,
+        _lengths(m, lk),
+        spec.traffic.density * 0.4,
+        limit * spec.traffic.speed_factor,
+        [(0.0, 140.0)],
+    )
     return _scene(spec, layout, route, ego, TrafficSpec(tuple(vehicles), spec.seed), behaviours, limit)
 
 
-def build_sequential_lane_change(spec) -> Scene:  # noqa: ANN001
+def build_sequential_lane_change(spec: ScenarioSpec) -> Scene:
     rng = scene_rng(spec)
     lanes = spec.road.lanes or 3
     limit = spec.road.speed_limit or 22.0
     before = (spec.road.length or 260.0) - 100.0
-    layout = highway_with_exit(spec.route_id, before, 120.0, lanes=lanes, lane_width=max(spec.road.lane_width, 3.5), speed_limit=limit)
+    layout = highway_with_exit(
+        spec.route_id,
+        before,
+        120.0,
+        lanes=lanes,
+        lane_width=max(spec.road.lane_width, 3.5),
+        speed_limit=limit,
+    )
     m = layout.map_data()
     spacing = (before - 40.0) / max(lanes, 1)
     legs = [Leg(m.lane_index[("c0", "c1", 0)], 5.0, 20.0)]
@@ -484,15 +631,30 @@ def build_sequential_lane_change(spec) -> Scene:  # noqa: ANN001
     vehicles = []
     for lane in range(lanes):
         lk = [("c0", "c1", lane), ("c1", "c2", lane), ("c2", "c3", lane)]
-        vehicles += _fill_lane(rng, lk, _lengths(m, lk), spec.traffic.density * 0.6, speed * (1.0 - 0.08 * lane), [(0.0, 30.0)] if lane == 0 else [])
-    return _scene(spec, layout, route, ego, TrafficSpec(tuple(vehicles), spec.seed, lane_change=False), [], limit)
+        vehicles += _fill_lane(
+            rng,
+            lk,
+            _lengths(m, lk),
+            spec.traffic.density * 0.6,
+            speed * (1.0 - 0.08 * lane),
+            [(0.0, 30.0)] if lane == 0 else [],
+        )
+    return _scene(
+        spec, layout, route, ego, TrafficSpec(tuple(vehicles), spec.seed, lane_change=False), [], limit
+    )
 
 
-def _junction(spec, limit: float) -> RoadLayout:  # noqa: ANN001
-    return four_way_junction(spec.route_id, arm_length=110.0, lanes=spec.road.lanes or 1, lane_width=spec.road.lane_width, speed_limit=limit)
+def _junction(spec: ScenarioSpec, limit: float) -> RoadLayout:
+    return four_way_junction(
+        spec.route_id,
+        arm_length=110.0,
+        lanes=spec.road.lanes or 1,
+        lane_width=spec.road.lane_width,
+        speed_limit=limit,
+    )
 
 
-def build_junction_left_turn(spec) -> Scene:  # noqa: ANN001
+def build_junction_left_turn(spec: ScenarioSpec) -> Scene:
     limit = spec.road.speed_limit or 11.1
     layout = _junction(spec, limit)
     m = layout.map_data()
@@ -509,10 +671,18 @@ def build_junction_left_turn(spec) -> Scene:  # noqa: ANN001
         SpawnSpec(("o1", "i1", 0), float(s), speed, speed, destination="o3~")
         for s in np.arange(rng.uniform(0, gap), 105.0, gap)
     ]
-    return _scene(spec, layout, route, ego, TrafficSpec(tuple(vehicles), spec.seed, flows=tuple(flows), lane_change=False), [], limit)
+    return _scene(
+        spec,
+        layout,
+        route,
+        ego,
+        TrafficSpec(tuple(vehicles), spec.seed, flows=tuple(flows), lane_change=False),
+        [],
+        limit,
+    )
 
 
-def build_blocked_intersection(spec) -> Scene:  # noqa: ANN001
+def build_blocked_intersection(spec: ScenarioSpec) -> Scene:
     limit = spec.road.speed_limit or 11.1
     layout = _junction(spec, limit)
     m = layout.map_data()
@@ -522,41 +692,95 @@ def build_blocked_intersection(spec) -> Scene:  # noqa: ANN001
     path = _lane_path_points(m, keys[1:])
     seg = np.linalg.norm(np.diff(path, axis=0), axis=1)
     turn_len = m.lanes[m.lane_index[keys[1]]].length
-    blocker = PathActor(1, ActorKind.CAR, path, s=turn_len + spec.param("blocker_offset"), v=0.0, target_v=0.0)
-    behaviours: list[Behaviour] = [Blocker(blocker, release_speed=limit * 0.8, wait_time=spec.param("wait_time"))]
+    blocker = PathActor(
+        1, ActorKind.CAR, path, s=turn_len + spec.param("blocker_offset"), v=0.0, target_v=0.0
+    )
+    behaviours: list[Behaviour] = [
+        Blocker(blocker, release_speed=limit * 0.8, wait_time=spec.param("wait_time"))
+    ]
     del seg
     speed = limit * spec.traffic.speed_factor
-    flows = [FlowSpec(("o1", "i1", 0), 12.0 / max(spec.traffic.density, 0.1), speed, destination="o3~", jitter=3.0)]
-    return _scene(spec, layout, route, ego, TrafficSpec((), spec.seed, flows=tuple(flows), lane_change=False), behaviours, limit)
+    flows = [
+        FlowSpec(("o1", "i1", 0), 12.0 / max(spec.traffic.density, 0.1), speed, destination="o3~", jitter=3.0)
+    ]
+    return _scene(
+        spec,
+        layout,
+        route,
+        ego,
+        TrafficSpec((), spec.seed, flows=tuple(flows), lane_change=False),
+        behaviours,
+        limit,
+    )
 
 
 SCENARIO_TYPES: dict[str, ScenarioType] = {
     t.name: t
     for t in [
-        ScenarioType("StaticCutIn", build_static_cut_in, {"trigger_distance": (6.0, 40.0, 22.0), "cut_speed": (2.0, 12.0, 6.0)}),
-        ScenarioType("HighwayCutIn", build_highway_cut_in, {"trigger_distance": (5.0, 60.0, 25.0), "speed_diff": (-8.0, 8.0, 0.0)}),
-        ScenarioType("HardBreakRoute", build_hard_break, {"trigger_time": (4.0, 30.0, 14.0), "decel": (3.0, 9.0, 6.0)}),
-        ScenarioType("HazardAtSideLane", build_hazard_side_lane, {"bicycle_speed": (1.0, 6.0, 3.0), "timeout": (30.0, 180.0, 120.0)}),
+        ScenarioType(
+            "StaticCutIn",
+            build_static_cut_in,
+            {"trigger_distance": (6.0, 40.0, 22.0), "cut_speed": (2.0, 12.0, 6.0)},
+        ),
+        ScenarioType(
+            "HighwayCutIn",
+            build_highway_cut_in,
+            {"trigger_distance": (5.0, 60.0, 25.0), "speed_diff": (-8.0, 8.0, 0.0)},
+        ),
+        ScenarioType(
+            "HardBreakRoute", build_hard_break, {"trigger_time": (4.0, 30.0, 14.0), "decel": (3.0, 9.0, 6.0)}
+        ),
+        ScenarioType(
+            "HazardAtSideLane",
+            build_hazard_side_lane,
+            {"bicycle_speed": (1.0, 6.0, 3.0), "timeout": (30.0, 180.0, 120.0)},
+        ),
         ScenarioType(
             "HazardAtSideLaneTwoWays",
             lambda spec: build_hazard_side_lane(spec, two_ways=True),
-            {"bicycle_speed": (1.0, 6.0, 3.0), "timeout": (30.0, 180.0, 120.0), "oncoming_gap": (15.0, 300.0, 130.0)},
+            {
+                "bicycle_speed": (1.0, 6.0, 3.0),
+                "timeout": (30.0, 180.0, 120.0),
+                "oncoming_gap": (15.0, 300.0, 130.0),
+            },
         ),
         ScenarioType(
             "ConstructionObstacleTwoWays",
             build_construction_two_ways,
-            {"zone_length": (6.0, 30.0, 14.0), "timeout": (30.0, 180.0, 120.0), "oncoming_gap": (15.0, 300.0, 130.0)},
+            {
+                "zone_length": (6.0, 30.0, 14.0),
+                "timeout": (30.0, 180.0, 120.0),
+                "oncoming_gap": (15.0, 300.0, 130.0),
+            },
         ),
-        ScenarioType("ParkingExit", build_parking_exit, {"gap_front": (3.0, 10.0, 5.0), "flow_gap": (20.0, 200.0, 60.0)}),
-        ScenarioType("ParkingCrossingPedestrian", build_parking_crossing_pedestrian, {"trigger_distance": (8.0, 50.0, 22.0), "walk_speed": (0.6, 3.0, 1.4)}),
-        ScenarioType("YieldToEmergencyVehicle", build_yield_to_emergency, {"ev_speed": (12.0, 30.0, 22.0), "duration": (10.0, 60.0, 25.0)}),
+        ScenarioType(
+            "ParkingExit",
+            build_parking_exit,
+            {"gap_front": (3.0, 10.0, 5.0), "flow_gap": (20.0, 200.0, 60.0)},
+        ),
+        ScenarioType(
+            "ParkingCrossingPedestrian",
+            build_parking_crossing_pedestrian,
+            {"trigger_distance": (8.0, 50.0, 22.0), "walk_speed": (0.6, 3.0, 1.4)},
+        ),
+        ScenarioType(
+            "YieldToEmergencyVehicle",
+            build_yield_to_emergency,
+            {"ev_speed": (12.0, 30.0, 22.0), "duration": (10.0, 60.0, 25.0)},
+        ),
         ScenarioType("SequentialLaneChange", build_sequential_lane_change, {}),
-        ScenarioType("NonSignalizedJunctionLeftTurn", build_junction_left_turn, {"oncoming_gap": (10.0, 200.0, 80.0)}),
-        ScenarioType("BlockedIntersection", build_blocked_intersection, {"blocker_offset": (-6.0, 15.0, 4.0), "wait_time": (1.0, 20.0, 4.0)}),
+        ScenarioType(
+            "NonSignalizedJunctionLeftTurn", build_junction_left_turn, {"oncoming_gap": (10.0, 200.0, 80.0)}
+        ),
+        ScenarioType(
+            "BlockedIntersection",
+            build_blocked_intersection,
+            {"blocker_offset": (-6.0, 15.0, 4.0), "wait_time": (1.0, 20.0, 4.0)},
+        ),
     ]
 }
 
 
-def build(spec) -> Scene:  # noqa: ANN001
+def build(spec: ScenarioSpec) -> Scene:
     """The Scene of a validated ScenarioSpec."""
     return SCENARIO_TYPES[spec.type].builder(spec)

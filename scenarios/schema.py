@@ -5,10 +5,10 @@ Every error names the file, the field and what is allowed, in one line.
 
 from __future__ import annotations
 
-import tomllib
 from pathlib import Path
 from typing import Literal
 
+import tomllib
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from sim.types import Weather, WeatherKind
@@ -129,7 +129,11 @@ class SuiteSpec(_Strict):
     def _expand(self) -> SuiteSpec:
         from scenarios.library import SCENARIO_TYPES
 
-        types = sorted(t for t, spec in SCENARIO_TYPES.items() if spec.backend == "highway") if self.types == "all" else self.types
+        types = (
+            sorted(t for t, spec in SCENARIO_TYPES.items() if spec.backend == "highway")
+            if self.types == "all"
+            else self.types
+        )
         routes = list(self.routes)
         for n, t in enumerate(types):
             for k, v in enumerate(self.variants):

@@ -21,7 +21,9 @@ class ClosedLoop:
     """Simulation + tracker. `on_tick(world)` is called after every tick and returns True when
     the route ends (the monitors' verdict)."""
 
-    def __init__(self, scene: Scene, on_tick: Callable[[WorldState], bool], backend: TrafficBackend | None = None) -> None:
+    def __init__(
+        self, scene: Scene, on_tick: Callable[[WorldState], bool], backend: TrafficBackend | None = None
+    ) -> None:
         self.sim = Simulation(scene, backend)
         self.on_tick = on_tick
         self.tracker = PIDTracker()
@@ -45,7 +47,9 @@ class ClosedLoop:
             if plan.control is not None:
                 control = plan.control
             else:
-                control = self.tracker.track(reframe_waypoints(plan.waypoints, planned_at, world.ego), world.ego)
+                control = self.tracker.track(
+                    reframe_waypoints(plan.waypoints, planned_at, world.ego), world.ego
+                )
             self.last_control = control
             self.world = self.sim.step(control)
             if self.on_tick(self.world):

@@ -29,7 +29,9 @@ class BicycleParams:
     rolling: float = 0.1
 
 
-def step_bicycle(ego: EgoState, control: Control, dt: float, params: BicycleParams = BicycleParams()) -> EgoState:
+def step_bicycle(
+    ego: EgoState, control: Control, dt: float, params: BicycleParams = BicycleParams()
+) -> EgoState:
     """Advance the ego by dt. Pure: returns a new EgoState.
 
     The wheel angle follows the command with a first-order lag; the speed integrates the net

@@ -65,7 +65,9 @@ class ClosedLoopEnv(gym.Env):
         self._monitor: EpisodeMonitor | None = None
         self._score = 0.0
 
-    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[dict[str, Any], dict[str, Any]]:
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[dict[str, Any], dict[str, Any]]:
         super().reset(seed=seed)
         if self._loop is not None:
             self._loop.close()
@@ -93,7 +95,13 @@ class ClosedLoopEnv(gym.Env):
         self._score = score
         terminated = self._loop.done
         truncated = not terminated and world.tick >= MAX_TICKS
-        return self.observe(self._scene, world), reward, terminated, truncated, {"score": score, "tick": world.tick}
+        return (
+            self.observe(self._scene, world),
+            reward,
+            terminated,
+            truncated,
+            {"score": score, "tick": world.tick},
+        )
 
     def close(self) -> None:
         if self._loop is not None:

@@ -111,9 +111,7 @@ class Arc:
 
     def offset(self, d: float) -> Arc:
         start = self.position(np.array([0.0]), d)[0]
-        return Arc(
-            (float(start[0]), float(start[1])), self.heading, self.radius - self.sign * d, self.angle
-        )
+        return Arc((float(start[0]), float(start[1])), self.heading, self.radius - self.sign * d, self.angle)
 
     def reversed(self) -> Arc:
         end = self.position(np.array([self.length]))[0]
@@ -489,9 +487,7 @@ def highway_with_exit(
     )
     specs = list(main.specs)
     decel = Straight((length_before, -(lanes + 0.5) * lane_width), 0.0, 60.0)
-    specs.append(
-        LaneSpec("c1", "c2", lanes, decel, lane_width, speed_limit * 0.8, line_types=(1, 2))
-    )
+    specs.append(LaneSpec("c1", "c2", lanes, decel, lane_width, speed_limit * 0.8, line_types=(1, 2)))
     bend = Arc((length_before + 60.0, -(lanes + 0.5) * lane_width), 0.0, exit_radius, exit_angle)
     end = bend.position(np.array([bend.length]))[0]
     specs.append(LaneSpec("c2", "x1", lanes, bend, lane_width, speed_limit * 0.6, line_types=(2, 2)))
@@ -631,7 +627,9 @@ def four_way_junction(
                 end = out.shape.position(np.array([0.0]))[0]
                 shape: Primitive
                 if turn == "straight":
-                    shape = Straight((float(start[0]), float(start[1])), h, float(np.linalg.norm(end - start)))
+                    shape = Straight(
+                        (float(start[0]), float(start[1])), h, float(np.linalg.norm(end - start))
+                    )
                 else:
                     # Quarter circle: the radius is the distance along the heading to the target line.
                     t = np.array([np.cos(h), np.sin(h)])
@@ -661,7 +659,12 @@ def four_way_junction(
             road_half = lanes * lane_width
             near, far_ = half + 0.5, half + 3.5
             polygon = np.stack(
-                [t * near + n * road_half, t * far_ + n * road_half, t * far_ - n * road_half, t * near - n * road_half]
+                [
+                    t * near + n * road_half,
+                    t * far_ + n * road_half,
+                    t * far_ - n * road_half,
+                    t * near - n * road_half,
+                ]
             )
             extra.append(Polyline(LineKind.CROSSING, polygon))
     stop_lines = tuple(

@@ -7,7 +7,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from sim.geometry import resample_polyline, world_to_local, wrap_angle
-from sim.roads import LaneKind, MapData
+from sim.roads import Lane, LaneKind, MapData
 from sim.types import Command
 
 WAYPOINT_STEP = 1.0
@@ -60,7 +60,10 @@ class Route:
     def target_and_command(self, xy: np.ndarray, yaw: float, index: int) -> tuple[np.ndarray, Command]:
         """The next route point at least 4 m ahead in the ego frame and the command governing it."""
         ahead = index
-        while ahead < len(self.waypoints) - 1 and np.linalg.norm(self.waypoints[ahead] - xy) < TARGET_MIN_DISTANCE:
+        while (
+            ahead < len(self.waypoints) - 1
+            and np.linalg.norm(self.waypoints[ahead] - xy) < TARGET_MIN_DISTANCE
+        ):
             ahead += 1
         look = min(len(self.waypoints), ahead + int(COMMAND_LOOKAHEAD / WAYPOINT_STEP))
         upcoming = self.commands[index:look]
@@ -133,7 +136,7 @@ def build_route(map_data: MapData, route_id: str, legs: list[Leg]) -> Route:
     )
 
 
-def _along(lane, s: np.ndarray) -> np.ndarray:
+def _along(lane: Lane, s: np.ndarray) -> np.ndarray:
     return np.stack(
         [np.interp(s, lane.stations, lane.points[:, 0]), np.interp(s, lane.stations, lane.points[:, 1])],
         axis=1,
@@ -152,7 +155,9 @@ def _turn_command(map_data: MapData, lane_id: int) -> Command:
     return Command.STRAIGHT
 
 
-def lane_path(map_data: MapData, keys: list[tuple[str, str, int]], s_start: float = 0.0, s_end: float | None = None) -> list[Leg]:
+def lane_path(
+    map_data: MapData, keys: list[tuple[str, str, int]], s_start: float = 0.0, s_end: float | None = None
+) -> list[Leg]:
     """Legs along lanes given by key: whole lanes, the first from `s_start`, the last up to `s_end`."""
     ids = [map_data.lane_index[k] for k in keys]
     legs = []

@@ -12,7 +12,9 @@ from sim.types import DT, EGO_LWH, ActorKind, Control, EgoState, WorldState
 class Simulation:
     """Steps one Scene. `reset` returns the first WorldState; `step(control)` the next one."""
 
-    def __init__(self, scene: Scene, backend: TrafficBackend | None = None, params: BicycleParams = BicycleParams()) -> None:
+    def __init__(
+        self, scene: Scene, backend: TrafficBackend | None = None, params: BicycleParams = BicycleParams()
+    ) -> None:
         self.scene = scene
         self.backend = backend if backend is not None else make_backend(scene.backend)
         self.params = params
@@ -28,7 +30,9 @@ class Simulation:
         for behaviour in scene.behaviours:
             scripted += behaviour.step(world0, 0.0)
         self.backend.place(placed + scripted)
-        self._world = self._assemble(0, ego, events=(), wrong_lane=False, scripted=tuple(a.id for a in scripted))
+        self._world = self._assemble(
+            0, ego, events=(), wrong_lane=False, scripted=tuple(a.id for a in scripted)
+        )
         return self._world
 
     def state(self) -> WorldState:
@@ -47,10 +51,14 @@ class Simulation:
         self.backend.place([_ego_actor(ego)] + scripted)
         self.backend.step(DT)
         wrong_lane = any(b.wrong_lane_allowed for b in self.scene.behaviours)
-        self._world = self._assemble(world.tick + 1, ego, tuple(events), wrong_lane, tuple(a.id for a in scripted))
+        self._world = self._assemble(
+            world.tick + 1, ego, tuple(events), wrong_lane, tuple(a.id for a in scripted)
+        )
         return self._world
 
-    def _assemble(self, tick: int, ego: EgoState, events: tuple, wrong_lane: bool, scripted: tuple) -> WorldState:
+    def _assemble(
+        self, tick: int, ego: EgoState, events: tuple, wrong_lane: bool, scripted: tuple
+    ) -> WorldState:
         return WorldState(
             time=tick * DT,
             tick=tick,
@@ -79,4 +87,3 @@ def _ego_actor(ego: EgoState) -> PlacedActor:
         speed=ego.speed,
         lwh=EGO_LWH,
     )
-

@@ -58,7 +58,7 @@ class PIDTracker:
         pairs = len(waypoints) - 1
         desired_speed = float(np.sum(np.linalg.norm(np.diff(waypoints, axis=0), axis=1)) * 2.0 / pairs)
         midpoints = np.linalg.norm((waypoints[1:] + waypoints[:-1]) / 2.0, axis=1)
-        # Bench2Drive scans pairs in order and keeps the first pair's start whose midpoint is nearest aim_dist.
+        # As Bench2Drive: the start of the first pair whose midpoint is nearest aim_dist.
         aim = waypoints[0]
         best = 1e5
         for i in range(pairs):

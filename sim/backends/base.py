@@ -15,7 +15,6 @@ import numpy as np
 from sim.roads import MapData, RoadLayout
 from sim.types import ActorArray, ActorKind, EgoState
 
-
 LaneKey = tuple[str, str, int]
 
 

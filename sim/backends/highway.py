@@ -23,8 +23,8 @@ from highway_env.road.road import LaneIndex, Road, RoadNetwork
 from highway_env.vehicle.behavior import IDMVehicle
 from highway_env.vehicle.kinematics import Vehicle
 
-from sim.geometry import box_corners, boxes_overlap
 from sim.backends.base import PlacedActor, SpawnSpec, TrafficSpec
+from sim.geometry import box_corners, boxes_overlap
 from sim.roads import Arc, LaneKind, LaneSpec, MapData, RoadLayout
 from sim.types import ACTOR_SIZE, ActorArray, ActorKind, EgoState, LightState
 
@@ -126,7 +126,9 @@ class IndexedIDMVehicle(IDMVehicle):
         self.follow_road()
         if self.enable_lane_change:
             self.change_lane_policy()
-        steering = _clip(self.steering_control(self.target_lane_index), -self.MAX_STEERING_ANGLE, self.MAX_STEERING_ANGLE)
+        steering = _clip(
+            self.steering_control(self.target_lane_index), -self.MAX_STEERING_ANGLE, self.MAX_STEERING_ANGLE
+        )
         front, rear = self.road.neighbour_vehicles(self, self.lane_index)
         acceleration = self.acceleration(self, front, rear)
         if self.lane_index != self.target_lane_index:
@@ -134,7 +136,9 @@ class IndexedIDMVehicle(IDMVehicle):
             acceleration = min(acceleration, self.acceleration(self, front, rear))
         self.action = {"steering": steering, "acceleration": _clip(acceleration, -self.ACC_MAX, self.ACC_MAX)}
 
-    def acceleration(self, ego_vehicle: Vehicle, front_vehicle: Vehicle = None, rear_vehicle: Vehicle = None) -> float:
+    def acceleration(
+        self, ego_vehicle: Vehicle, front_vehicle: Vehicle = None, rear_vehicle: Vehicle = None
+    ) -> float:
         if not ego_vehicle or not isinstance(ego_vehicle, Vehicle):
             return 0.0
         target = getattr(ego_vehicle, "target_speed", 0)
@@ -149,7 +153,9 @@ class IndexedIDMVehicle(IDMVehicle):
             d = s_front - s_self
             h = ego_vehicle.heading
             fs, fh = front_vehicle.speed, front_vehicle.heading
-            dv = (speed * math.cos(h) - fs * math.cos(fh)) * math.cos(h) + (speed * math.sin(h) - fs * math.sin(fh)) * math.sin(h)
+            dv = (speed * math.cos(h) - fs * math.cos(fh)) * math.cos(h) + (
+                speed * math.sin(h) - fs * math.sin(fh)
+            ) * math.sin(h)
             ab = -self.COMFORT_ACC_MAX * self.COMFORT_ACC_MIN
             d_star = self.DISTANCE_WANTED + speed * self.TIME_WANTED + speed * dv / (2 * math.sqrt(ab))
             acceleration -= self.COMFORT_ACC_MAX * (d_star / _not_zero(d)) ** 2
@@ -173,7 +179,9 @@ class IndexedIDMVehicle(IDMVehicle):
         delta_f = self.action["steering"]
         beta = math.atan(0.5 * math.tan(delta_f))
         h = self.heading + beta
-        self.position = self.position + np.array([self.speed * math.cos(h) * dt, self.speed * math.sin(h) * dt])
+        self.position = self.position + np.array(
+            [self.speed * math.cos(h) * dt, self.speed * math.sin(h) * dt]
+        )
         if self.impact is not None:
             self.position += self.impact
             self.crashed = True
@@ -184,7 +192,10 @@ class IndexedIDMVehicle(IDMVehicle):
 
     def follow_road(self) -> None:
         lane = self.road.network.get_lane(self.target_lane_index)
-        if lane_coordinates(lane, self.position[0], self.position[1])[0] > lane.length - AbstractLane.VEHICLE_LENGTH / 2:
+        if (
+            lane_coordinates(lane, self.position[0], self.position[1])[0]
+            > lane.length - AbstractLane.VEHICLE_LENGTH / 2
+        ):
             super().follow_road()
 
     def on_state_update(self) -> None:
@@ -219,7 +230,9 @@ class IndexedRoad(Road):
         _from, _to, i = index
         nearby = [index]
         nearby += [(_from, _to, j) for j in range(len(self.network.graph[_from][_to])) if j != i]
-        nearby += [(_to, nxt, j) for nxt, lanes in self.network.graph.get(_to, {}).items() for j in range(len(lanes))]
+        nearby += [
+            (_to, nxt, j) for nxt, lanes in self.network.graph.get(_to, {}).items() for j in range(len(lanes))
+        ]
         return nearby
 
     def nearby_lane_index(self, vehicle: Vehicle) -> LaneIndex | None:
@@ -257,7 +270,11 @@ class IndexedRoad(Road):
             return cached
         lane = self._lanes[lane_index]
         s, lat = _local_coordinates(lane, self._positions)
-        on = (np.abs(lat) <= lane.width / 2 + 1.0) & (s >= -Vehicle.LENGTH) & (s < lane.length + Vehicle.LENGTH)
+        on = (
+            (np.abs(lat) <= lane.width / 2 + 1.0)
+            & (s >= -Vehicle.LENGTH)
+            & (s < lane.length + Vehicle.LENGTH)
+        )
         idx = np.flatnonzero(on)
         order = idx[np.argsort(s[idx], kind="stable")]
         stations = [float(s[i]) for i in order]
@@ -267,7 +284,9 @@ class IndexedRoad(Road):
         self._lane_cache[lane_index] = entry
         return entry
 
-    def neighbour_vehicles(self, vehicle: Vehicle, lane_index: LaneIndex = None) -> tuple[Vehicle | None, Vehicle | None]:
+    def neighbour_vehicles(
+        self, vehicle: Vehicle, lane_index: LaneIndex = None
+    ) -> tuple[Vehicle | None, Vehicle | None]:
         lane_index = lane_index or vehicle.lane_index
         if not lane_index or lane_index not in self._lanes:
             return None, None
@@ -448,7 +467,10 @@ class HighwayEnvBackend:
                 keep.append(v)
                 continue
             _, _to, _ = v.lane_index
-            if not graph.get(_to) and lane_coordinates(v.lane, v.position[0], v.position[1])[0] > v.lane.length + 5.0:
+            if (
+                not graph.get(_to)
+                and lane_coordinates(v.lane, v.position[0], v.position[1])[0] > v.lane.length + 5.0
+            ):
                 continue
             keep.append(v)
         self.road.vehicles = keep

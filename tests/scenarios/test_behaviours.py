@@ -3,7 +3,15 @@
 import numpy as np
 import pytest
 
-from scenarios.behaviours import Blocker, CrossingPedestrian, CutIn, EmergencyApproach, HardBrake, OvertakeZone, PathActor
+from scenarios.behaviours import (
+    Blocker,
+    CrossingPedestrian,
+    CutIn,
+    EmergencyApproach,
+    HardBrake,
+    OvertakeZone,
+    PathActor,
+)
 from sim.roads import Section, corridor
 from sim.route import build_route, lane_path
 from sim.types import DT, ActorArray, ActorKind, EgoState, WorldState
@@ -60,7 +68,14 @@ def test_hard_brake_decelerates_at_the_given_rate():
 
 def test_pedestrian_walks_once_the_ego_is_near():
     crossing = np.array([100.0, -1.75])
-    ped = PathActor(1, ActorKind.PEDESTRIAN, np.array([[100.0, -6.0], [100.0, 6.0]]), target_v=0.0, accel=10.0, keep_gap=False)
+    ped = PathActor(
+        1,
+        ActorKind.PEDESTRIAN,
+        np.array([[100.0, -6.0], [100.0, 6.0]]),
+        target_v=0.0,
+        accel=10.0,
+        keep_gap=False,
+    )
     behaviour = CrossingPedestrian(ped, crossing, trigger_distance=25.0, speed=1.5)
     trace = run(behaviour, ego_x0=0.0, seconds=12.0)
     # Box centre reaches 25 m from the crossing at 10 t + 1.4 = 75: t = 7.36 s.

@@ -26,7 +26,17 @@ def error_of(path: Path) -> str:
 
 def test_shipped_suites_load():
     dev10 = load_suite(SUITES / "dev10.toml")
-    assert [r.route_id for r in dev10.routes] == ["3514", "3255", "26405", "25381", "25378", "25424", "2091", "27494", "17569"]
+    assert [r.route_id for r in dev10.routes] == [
+        "3514",
+        "3255",
+        "26405",
+        "25381",
+        "25378",
+        "25424",
+        "2091",
+        "27494",
+        "17569",
+    ]
     assert len(load_suite(SUITES / "smoke.toml").routes) == 2
     base = load_suite(SUITES / "base.toml")
     highway_types = [t for t, spec in SCENARIO_TYPES.items() if spec.backend == "highway"]
@@ -39,7 +49,9 @@ def test_unknown_type_lists_the_allowed_ones(tmp_path):
 
 
 def test_out_of_range_parameter(tmp_path):
-    message = error_of(write(tmp_path, 'route_id = "a"\ntype = "StaticCutIn"\nparams = { cut_speed = 99.0 }\n'))
+    message = error_of(
+        write(tmp_path, 'route_id = "a"\ntype = "StaticCutIn"\nparams = { cut_speed = 99.0 }\n')
+    )
     assert "params.cut_speed" in message and "2.0..12.0" in message
 
 
@@ -60,10 +72,16 @@ def test_malformed_toml_and_missing_file(tmp_path):
 
 
 def test_duplicate_route_ids(tmp_path):
-    text = '[[routes]]\nroute_id = "a"\ntype = "StaticCutIn"\n[[routes]]\nroute_id = "a"\ntype = "HardBreakRoute"\nname = "x"\n'
+    route = '[[routes]]\nroute_id = "a"\ntype = "{}"\n'
+    text = route.format("StaticCutIn") + route.format("HardBreakRoute")
     assert "duplicate route_id a" in error_of(write(tmp_path, 'name = "s"\n' + text))
 
 
 def test_single_scenario_file(tmp_path):
-    spec = load_scenario(write(tmp_path, 'route_id = "a"\ntype = "HardBreakRoute"\nparams = { decel = 8.0 }\n'))
-    assert spec.param("decel") == 8.0 and spec.param("trigger_time") == SCENARIO_TYPES["HardBreakRoute"].params["trigger_time"][2]
+    spec = load_scenario(
+        write(tmp_path, 'route_id = "a"\ntype = "HardBreakRoute"\nparams = { decel = 8.0 }\n')
+    )
+    assert (
+        spec.param("decel") == 8.0
+        and spec.param("trigger_time") == SCENARIO_TYPES["HardBreakRoute"].params["trigger_time"][2]
+    )

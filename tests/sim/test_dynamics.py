@@ -9,7 +9,9 @@ from sim.dynamics import BicycleParams, step_bicycle
 from sim.types import DT, Control, EgoState
 
 
-def drive(ego: EgoState, control: Control, seconds: float, params: BicycleParams = BicycleParams()) -> EgoState:
+def drive(
+    ego: EgoState, control: Control, seconds: float, params: BicycleParams = BicycleParams()
+) -> EgoState:
     for _ in range(int(round(seconds / DT))):
         ego = step_bicycle(ego, control, DT, params)
     return ego

@@ -6,9 +6,18 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from shapely.geometry import Point, Polygon
 
-from sim.geometry import box_corners, boxes_overlap, local_to_world, points_in_polygon, resample_polyline, world_to_local
+from sim.geometry import (
+    box_corners,
+    boxes_overlap,
+    local_to_world,
+    points_in_polygon,
+    resample_polyline,
+    world_to_local,
+)
 
-box = st.tuples(st.floats(-10, 10), st.floats(-10, 10), st.floats(-np.pi, np.pi), st.floats(0.3, 8), st.floats(0.3, 4))
+box = st.tuples(
+    st.floats(-10, 10), st.floats(-10, 10), st.floats(-np.pi, np.pi), st.floats(0.3, 8), st.floats(0.3, 4)
+)
 
 
 @settings(max_examples=200, deadline=None)

@@ -14,7 +14,10 @@ from sim.types import ActorKind, EgoState
 def spawn_pair(seed: int, n: int):
     layout = corridor("t", (Section(300.0), Section(0.0, 150.0, 0.6), Section(200.0)), lanes_forward=3)
     rng = np.random.default_rng(seed)
-    starts = [("c0", "c1", int(rng.integers(0, 3)), float(s), float(rng.uniform(8, 14))) for s in np.sort(rng.uniform(0, 280, n))]
+    starts = [
+        ("c0", "c1", int(rng.integers(0, 3)), float(s), float(rng.uniform(8, 14)))
+        for s in np.sort(rng.uniform(0, 280, n))
+    ]
     roads = []
     for road_cls, vehicle_cls in ((Road, IDMVehicle), (IndexedRoad, IndexedIDMVehicle)):
         network = build_network(layout)
@@ -57,7 +60,9 @@ def test_neighbour_queries_match_stock_on_every_lane():
 def test_traffic_reacts_to_the_placed_ego():
     layout = corridor("t", (Section(300.0),), lanes_forward=1)
     backend = HighwayEnvBackend()
-    spec = TrafficSpec((SpawnSpec(("c0", "c1", 0), 10.0, 12.0, 12.0, ActorKind.CAR),), seed=0, lane_change=False)
+    spec = TrafficSpec(
+        (SpawnSpec(("c0", "c1", 0), 10.0, 12.0, 12.0, ActorKind.CAR),), seed=0, lane_change=False
+    )
     backend.reset(layout, layout.map_data(), spec, EgoState(60.0, -1.75, 0.0, 0.0))
     for _ in range(200):
         backend.place([PlacedActor(0, ActorKind.CAR, 60.0, -1.75, 0.0, 0.0, (4.9, 2.1, 1.5))])

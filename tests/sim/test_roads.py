@@ -6,15 +6,30 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from sim.backends.highway import to_highway_lane
-from sim.roads import Arc, LaneKind, LineKind, Section, Straight, corridor, four_way_junction, highway_with_exit, highway_with_merge
+from sim.roads import (
+    Arc,
+    LaneKind,
+    LineKind,
+    Section,
+    Straight,
+    corridor,
+    four_way_junction,
+    highway_with_exit,
+    highway_with_merge,
+)
 from sim.route import Leg, build_route, lane_path
 from sim.types import Command
 
 
 @settings(max_examples=40, deadline=None)
 @given(
-    st.floats(-50, 50), st.floats(-50, 50), st.floats(-np.pi, np.pi), st.floats(20, 300),
-    st.floats(0.2, 1.5), st.sampled_from([-1.0, 1.0]), st.floats(-4, 4),
+    st.floats(-50, 50),
+    st.floats(-50, 50),
+    st.floats(-np.pi, np.pi),
+    st.floats(20, 300),
+    st.floats(0.2, 1.5),
+    st.sampled_from([-1.0, 1.0]),
+    st.floats(-4, 4),
 )
 def test_highway_env_lanes_match_our_primitives(x, y, heading, radius, angle, sign, d):
     from sim.roads import LaneSpec
@@ -26,7 +41,9 @@ def test_highway_env_lanes_match_our_primitives(x, y, heading, radius, angle, si
         ours = shape.position(s, d)
         theirs = np.array([lane.position(si, d) for si in s])
         assert ours == pytest.approx(theirs, abs=1e-9)
-        assert np.cos(shape.heading_at(s)) == pytest.approx(np.cos([lane.heading_at(si) for si in s]), abs=1e-9)
+        assert np.cos(shape.heading_at(s)) == pytest.approx(
+            np.cos([lane.heading_at(si) for si in s]), abs=1e-9
+        )
 
 
 def test_arc_offset_and_reverse_are_consistent():
@@ -58,9 +75,13 @@ def test_two_way_corridor_markings():
 
 def test_junction_turn_commands_and_successors():
     m = four_way_junction("j", lanes=1).map_data()
-    route = build_route(m, "r", lane_path(m, [("o3", "i3", 0), ("i3", "i2~", 0), ("i2~", "o2~", 0)], 50.0, 40.0))
+    route = build_route(
+        m, "r", lane_path(m, [("o3", "i3", 0), ("i3", "i2~", 0), ("i2~", "o2~", 0)], 50.0, 40.0)
+    )
     assert Command.LEFT in set(route.commands.tolist())
-    right = build_route(m, "r", lane_path(m, [("o3", "i3", 0), ("i3", "i0~", 0), ("i0~", "o0~", 0)], 50.0, 40.0))
+    right = build_route(
+        m, "r", lane_path(m, [("o3", "i3", 0), ("i3", "i0~", 0), ("i0~", "o0~", 0)], 50.0, 40.0)
+    )
     assert Command.RIGHT in set(right.commands.tolist())
     incoming = m.lanes[m.lane_index[("o3", "i3", 0)]]
     assert len(incoming.successors) == 3
