@@ -222,6 +222,48 @@ class CutIn(_Base):
         return [a.placed()]
 
 
+class RampMerge(_Base):
+    """A car waits on an on-ramp until the ego's route station passes `release_station`, then
+    accelerates to `merge_speed` and, `change_at` metres along its path (on the acceleration
+    lane), changes into the ego's lane `target_path` (HighwayCutIn)."""
+
+    def __init__(
+        self,
+        actor: PathActor,
+        route: Route,
+        target_path: np.ndarray,
+        release_station: float,
+        merge_speed: float,
+        change_at: float,
+        change_length: float = 12.0,
+    ) -> None:
+        super().__init__()
+        self.actor = actor
+        self.route = route
+        self.target_path = target_path
+        self.release_station = release_station
+        self.merge_speed = merge_speed
+        self.change_at = change_at
+        self.change_length = change_length
+        self.released_at: float | None = None
+        self.merged = False
+
+    def step(self, world: WorldState, dt: float) -> list[PlacedActor]:
+        a = self.actor
+        if self.released_at is None and ego_station(self.route, world) >= self.release_station:
+            self.released_at = world.time
+            a.target_v = self.merge_speed
+            a.accel = 3.5
+            a.keep_gap = False
+        if self.released_at is not None and not self.merged and a.s >= self.change_at:
+            self.merged = True
+            a.set_path(lane_change_path(a.path, a.s, self.target_path, self.change_length), 0.0)
+            a.keep_gap = True
+        if dt > 0:
+            a.advance(world, dt)
+        return [a.placed()]
+
+
 class HardBrake(_Base):
     """A lead car ahead of the ego brakes at `decel` when the ego is within `trigger_distance` of it,
     stands for `stop_time` seconds, then drives on."""

@@ -22,6 +22,7 @@ from scenarios.behaviours import (
     HardBrake,
     OvertakeZone,
     PathActor,
+    RampMerge,
     StaticProps,
 )
 from sim.backends.base import FlowSpec, PlacedActor, SpawnSpec, TrafficSpec
@@ -257,9 +258,10 @@ def build_highway_cut_in(spec: ScenarioSpec) -> Scene:
     rng = scene_rng(spec)
     lanes = spec.road.lanes or 2
     limit = spec.road.speed_limit or 22.0
+    before, ramp_length = 150.0, 100.0
     layout = highway_with_merge(
         spec.route_id,
-        150.0,
+        before,
         90.0,
         150.0,
         lanes=lanes,
@@ -274,13 +276,16 @@ def build_highway_cut_in(spec: ScenarioSpec) -> Scene:
     ramp = _lane_path_points(m, [("r0", "r1", 0), ("r1", "c2", lanes)])
     ego_lane_path = _lane_path_points(m, keys)
     merger = PathActor(1, ActorKind.CAR, ramp, s=20.0, v=0.0, target_v=0.0)
+    # The merger starts so that it reaches the end of the ramp about when the ego passes it.
+    release_station = before - 10.0 - spec.param("trigger_distance") * spec.trigger_scale - 50.0
     behaviours: list[Behaviour] = [
-        _RampMerge(
+        RampMerge(
             merger,
             route,
             ego_lane_path,
-            spec.param("trigger_distance") * spec.trigger_scale,
-            limit * 0.8 + spec.param("speed_diff"),
+            release_station=release_station,
+            merge_speed=limit * 0.8 + spec.param("speed_diff"),
+            change_at=ramp_length + 30.0,
         )
     ]
     speed = limit * spec.traffic.speed_factor
@@ -289,33 +294,6 @@ def build_highway_cut_in(spec: ScenarioSpec) -> Scene:
         lk = [("c0", "c1", lane), ("c1", "c2", lane), ("c2", "c3", lane)]
         vehicles += _fill_lane(rng, lk, _lengths(m, lk), spec.traffic.density, speed, [])
     return _scene(spec, layout, route, ego, TrafficSpec(tuple(vehicles), spec.seed), behaviours, limit)
-
-
-class _RampMerge(CutIn):
-    """HighwayCutIn: the merging car waits on the ramp and is released so that it reaches the merge
-    point just ahead of the ego; then it changes into the ego's lane."""
-
-    def step(self, world: WorldState, dt: float) -> list[PlacedActor]:
-        a = self.actor
-        if self.triggered_at is None:
-            ego_s = float(np.linalg.norm(world.ego.xy - self.route.waypoints[0]))
-            if ego_s >= 150.0 - self.trigger_distance - 50.0:
-                self.triggered_at = world.time
-                a.target_v = self.cut_speed
-                a.accel = 3.5
-                a.keep_gap = False
-        elif a.s >= 100.0 + 30.0 and not a.keep_gap and a.v > 0:
-            a.set_path(_blend_to(a, self.target_path, self.change_length), 0.0)
-            a.keep_gap = True
-        if dt > 0:
-            a.advance(world, dt)
-        return [a.placed()]
-
-
-def _blend_to(actor: PathActor, target: np.ndarray, length: float) -> np.ndarray:
-    from scenarios.behaviours import lane_change_path
-
-    return lane_change_path(actor.path, actor.s, target, length)
 
 
 def build_hard_break(spec: ScenarioSpec) -> Scene:
@@ -690,7 +668,6 @@ def build_blocked_intersection(spec: ScenarioSpec) -> Scene:
     route = build_route(m, spec.route_id, lane_path(m, keys, 40.0, 70.0))
     ego = _ego_at(route, 0.0)
     path = _lane_path_points(m, keys[1:])
-    seg = np.linalg.norm(np.diff(path, axis=0), axis=1)
     turn_len = m.lanes[m.lane_index[keys[1]]].length
     blocker = PathActor(
         1, ActorKind.CAR, path, s=turn_len + spec.param("blocker_offset"), v=0.0, target_v=0.0
@@ -698,7 +675,6 @@ def build_blocked_intersection(spec: ScenarioSpec) -> Scene:
     behaviours: list[Behaviour] = [
         Blocker(blocker, release_speed=limit * 0.8, wait_time=spec.param("wait_time"))
     ]
-    del seg
     speed = limit * spec.traffic.speed_factor
     flows = [
         FlowSpec(("o1", "i1", 0), 12.0 / max(spec.traffic.density, 0.1), speed, destination="o3~", jitter=3.0)
