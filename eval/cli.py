@@ -92,6 +92,34 @@ def cmd_drive(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_collect(args: argparse.Namespace) -> int:
+    from eval.collect import collect
+
+    if args.suite != "train":
+        raise UsageError(f"--suite {args.suite}: collection uses the randomised 'train' suite only")
+    if args.episodes < 1:
+        raise UsageError("--episodes must be at least 1")
+    manifest = collect(
+        Path(args.out),
+        args.episodes,
+        seed=args.seed,
+        workers=args.workers,
+        perturb=not args.no_perturb,
+        progress=_episode_progress,
+    )
+    ticks = sum(e["ticks"] for e in manifest["episodes"])
+    print(f"{len(manifest['episodes'])} episodes, {ticks} agent ticks in {args.out}")
+    return 0
+
+
+def _episode_progress(results: Iterable, total: int) -> Iterable:
+    from tqdm import tqdm
+
+    yield from tqdm(
+        results, total=total, unit="episode", desc="episodes", file=sys.stderr, dynamic_ncols=True
+    )
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="sparc-sim", description=__doc__)
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
@@ -109,6 +137,17 @@ def build_parser() -> argparse.ArgumentParser:
     drive.add_argument("--fail-under-ds", type=float, default=None, help="exit 3 when DS is below")
     drive.add_argument("--fail-under-sr", type=float, default=None, help="exit 3 when SR (%%) is below")
     drive.set_defaults(func=cmd_drive)
+
+    collect = sub.add_parser("collect", help="log expert drives of randomised training variants")
+    collect.add_argument("--suite", default="train", help="the randomised training suite: train")
+    collect.add_argument("--episodes", type=int, required=True, help="number of episodes")
+    collect.add_argument("--out", required=True, help="dataset directory (rerunning into it resumes)")
+    collect.add_argument(
+        "--seed", type=int, default=1_000_000, help="seed of the variants (disjoint from dev10/base)"
+    )
+    collect.add_argument("--workers", type=int, default=1, help="worker processes")
+    collect.add_argument("--no-perturb", action="store_true", help="no control perturbations")
+    collect.set_defaults(func=cmd_collect)
     return parser
 
 

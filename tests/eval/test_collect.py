@@ -1,0 +1,56 @@
+"""Expert data collection: logs rebuild the world exactly, runs are deterministic and resumable."""
+
+import numpy as np
+import pytest
+
+from agent.data import EpisodeLog
+from eval.collect import collect, collect_episode
+from scenarios.library import build
+from scenarios.randomize import TRAIN_SEED_BASE, random_variant
+
+
+def test_training_variants_are_disjoint_from_evaluation_seeds_and_cover_types():
+    specs = [random_variant(k) for k in range(24)]
+    assert all(s.seed >= TRAIN_SEED_BASE for s in specs)
+    assert len({s.type for s in specs}) == 12
+    assert len({s.weather.kind for s in specs}) == 5
+
+
+def test_episode_log_round_trip_rebuilds_the_world(tmp_path):
+    spec = random_variant(10).model_copy(
+        update={"road": random_variant(10).road.model_copy(update={"length": 100.0})}
+    )
+    path = tmp_path / "e.npz"
+    outcome = collect_episode(spec, path)
+    log = EpisodeLog.load(path)
+    assert len(log) == -(-outcome["ticks"] // 2)  # one row per agent tick (every second tick)
+    scene = build(spec)
+    assert len(log.map.lanes) == len(scene.map.lanes)
+    for a, b in zip(log.map.polylines, scene.map.polylines, strict=True):
+        assert a.kind == b.kind and np.array_equal(a.points, b.points)
+    world = log.world(len(log) // 2)
+    assert world.ego.x == log.ego[len(log) // 2, 0]
+    assert len(world.actors) == int(log.actor_valid[len(log) // 2].sum())
+    assert log.plan.shape == (len(log), 6, 2) and np.isfinite(log.plan).all()
+    assert log.perturbed.any(), "perturbations happen during an episode"
+    # The label is the expert's plan: forward progress in its ego frame.
+    assert (log.plan[:, -1, 0] >= -0.5).all()
+
+
+def test_collection_is_deterministic_and_resumes(tmp_path):
+    a, b = tmp_path / "a", tmp_path / "b"
+    collect(a, 2)
+    collect(b, 1)
+    manifest = collect(b, 2)
+    assert [e["id"] for e in manifest["episodes"]] == [random_variant(k).route_id for k in range(2)]
+    for k in range(2):
+        la = EpisodeLog.load(a / "episodes" / f"{random_variant(k).route_id}.npz")
+        lb = EpisodeLog.load(b / "episodes" / f"{random_variant(k).route_id}.npz")
+        assert np.array_equal(la.ego, lb.ego) and np.array_equal(la.plan, lb.plan)
+
+
+def test_corrupt_episode_is_named(tmp_path):
+    path = tmp_path / "bad.npz"
+    path.write_bytes(b"not a zip")
+    with pytest.raises(ValueError, match="bad.npz"):
+        EpisodeLog.load(path)
