@@ -136,10 +136,18 @@ class ExpertAgent:
         """Decide whether to pass an obstacle or make way for an emergency vehicle."""
         if self._shift is not None:
             start, end, offset = self._shift
+            passing = self._overtake_need(world, s_ego, behind=12.0)
+            if passing is not None and passing[1] > end:
+                end = passing[1]  # moving obstacles (cyclists) are still ahead: stay out longer
+                self._shift = (start, end, offset)
             if s_ego > end + 15.0:
                 self._shift = None
-            elif s_ego < start - 15.0 and not self._side_clear(world, s_ego, start, end, offset):
-                self._shift = None  # not started yet and the gap closed: wait behind
+            elif not self._side_clear(
+                world, s_ego, max(start, s_ego), end, offset, oncoming_only=s_ego >= start - 15.0
+            ):
+                # Not started yet and the gap closed, or oncoming traffic now leaves no room to
+                # finish: get back behind the obstacle rather than meet it head-on.
+                self._shift = None
             return
         overtake = self._overtake_need(world, s_ego)
         if overtake is not None:
@@ -165,7 +173,9 @@ class ExpertAgent:
         lat = -rel[:, 0] * np.sin(h) + rel[:, 1] * np.cos(h)
         return r.stations[k] + along, lat
 
-    def _overtake_need(self, world: WorldState, s_ego: float) -> tuple[float, float] | None:
+    def _overtake_need(
+        self, world: WorldState, s_ego: float, behind: float = 0.0
+    ) -> tuple[float, float] | None:
         """Route span (start, end) blocked by slow obstacles that one should pass, if any ahead."""
         a = world.actors
         if len(a) == 0:
@@ -178,11 +188,11 @@ class ExpertAgent:
             return None
         s, lat = self._route_frame(a.xyz[cand, :2])
         half = EGO_LWH[1] / 2 + a.lwh[cand, 1] / 2 + self.config.corridor_margin
-        block = (np.abs(lat) < half) & (s > s_ego) & (s < s_ego + 45.0)
+        block = (np.abs(lat) < half) & (s > s_ego - behind) & (s < s_ego + 45.0)
         if not np.any(block):
             return None
         # The blocked span grows over every obstacle of the group within 12 m of each other.
-        s_all = np.sort(s[(np.abs(lat) < half + 1.5) & (s > s_ego - 5.0)])
+        s_all = np.sort(s[(np.abs(lat) < half + 1.5) & (s > s_ego - max(5.0, behind))])
         start = float(s[block].min())
         end = start
         for value in s_all:
@@ -233,7 +243,15 @@ class ExpertAgent:
                 return lane.width
         return None
 
-    def _side_clear(self, world: WorldState, s_ego: float, start: float, end: float, offset: float) -> bool:
+    def _side_clear(
+        self,
+        world: WorldState,
+        s_ego: float,
+        start: float,
+        end: float,
+        offset: float,
+        oncoming_only: bool = False,
+    ) -> bool:
         """No vehicle in the target lane conflicts with our stay there (oncoming or alongside)."""
         a = world.actors
         moving = np.isin(a.kind, [int(k) for k in OVERTAKE_KINDS], invert=True)
@@ -248,14 +266,14 @@ class ExpertAgent:
         k = np.clip(np.searchsorted(self.route.stations, s), 0, len(self.route.headings) - 1)
         oncoming = np.cos(heading - self.route.headings[k]) < 0
         v_ego = max(world.ego.speed, 3.0)
-        t_clear = (end - s_ego + 10.0) / max(v_ego, 6.0) + 3.0
+        t_clear = (end - s_ego + 10.0) / max(v_ego, 8.0) + 2.0
         speeds = a.speed[moving]
         for i in np.flatnonzero(in_lane):
             if oncoming[i]:
                 # Where the oncoming car will be when we are done must still be ahead of the zone.
                 if s[i] > s_ego - 5.0 and s[i] - speeds[i] * t_clear < end + 15.0:
                     return False
-            else:
+            elif not oncoming_only:
                 rel = s[i] - s_ego
                 closing = speeds[i] - world.ego.speed
                 if -25.0 < rel < 12.0 or (rel <= -25.0 and closing * 4.0 > -rel - 10.0):

@@ -108,9 +108,18 @@ class PathActor:
         self.v = max(0.0, self.v + a * dt)
         self.s = min(self.s + self.v * dt, self.length)
 
-    def placed(self) -> PlacedActor:
+    @property
+    def finished(self) -> bool:
+        """A moving actor that reached the end of its path leaves the scene (as CARLA's
+        scenarios destroy their actors) instead of standing there at its last speed."""
+        return self.s >= self.length and self.target_v > 0
+
+    def placed(self) -> list[PlacedActor]:
+        """The actor as placed in the world: one entry, or none once it has left."""
+        if self.finished:
+            return []
         x, y, yaw = self.pose()
-        return PlacedActor(self.id, self.kind, x, y, yaw, self.v, self.lwh, self.light_on)
+        return [PlacedActor(self.id, self.kind, x, y, yaw, self.v, self.lwh, self.light_on)]
 
 
 def ego_station(route: Route, world: WorldState) -> float:
@@ -173,7 +182,7 @@ class FollowPath(_Base):
         for actor in self.actors:
             if dt > 0:
                 actor.advance(world, dt)
-        return [a.placed() for a in self.actors]
+        return [p for a in self.actors for p in a.placed()]
 
 
 class CutIn(_Base):
@@ -219,7 +228,7 @@ class CutIn(_Base):
             a.keep_gap = True
         if dt > 0:
             a.advance(world, dt)
-        return [a.placed()]
+        return a.placed()
 
 
 class RampMerge(_Base):
@@ -261,7 +270,7 @@ class RampMerge(_Base):
             a.keep_gap = True
         if dt > 0:
             a.advance(world, dt)
-        return [a.placed()]
+        return a.placed()
 
 
 class HardBrake(_Base):
@@ -296,7 +305,7 @@ class HardBrake(_Base):
             a.keep_gap = True
         if dt > 0:
             a.advance(world, dt)
-        return [a.placed()]
+        return a.placed()
 
 
 class CrossingPedestrian(_Base):
@@ -323,7 +332,7 @@ class CrossingPedestrian(_Base):
             a.target_v = self.speed
         if dt > 0:
             a.advance(world, dt)
-        return [a.placed()]
+        return a.placed()
 
 
 class EmergencyApproach(_Base):
@@ -361,7 +370,7 @@ class EmergencyApproach(_Base):
                         (float(world.ego.x), float(world.ego.y)),
                     )
                 )
-        return [a.placed()]
+        return a.placed()
 
 
 class OvertakeZone(_Base):
@@ -381,10 +390,12 @@ class OvertakeZone(_Base):
         opposite_lane: bool,
         allow_before: float = 40.0,
         allow_after: float = 25.0,
+        obstacles: tuple[PathActor, ...] = (),
     ) -> None:
         super().__init__()
         self.route = route
         self.s_start, self.s_end = s_start, s_end
+        self.obstacles = obstacles  # moving obstacles (cyclists) carry the zone's end with them
         self.timeout = timeout
         self.opposite_lane = opposite_lane
         self.allow_before, self.allow_after = allow_before, allow_after
@@ -398,6 +409,11 @@ class OvertakeZone(_Base):
 
     def step(self, world: WorldState, dt: float) -> list[PlacedActor]:
         s = ego_station(self.route, world)
+        for actor in self.obstacles:
+            if not actor.finished:
+                x, y, _ = actor.pose()
+                k = self.route.nearest_index(np.array([x, y]), 0, len(self.route.waypoints))
+                self.s_end = max(self.s_end, float(self.route.stations[k]) + actor.lwh[0] / 2)
         self._allowed = (
             self.opposite_lane and self.s_start - self.allow_before <= s <= self.s_end + self.allow_after
         )
@@ -448,4 +464,4 @@ class Blocker(_Base):
             a.target_v = self.release_speed
         if dt > 0:
             a.advance(world, dt)
-        return [a.placed()]
+        return a.placed()
