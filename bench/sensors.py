@@ -66,14 +66,17 @@ def peer(suite: SensorSuite, world, frames: int) -> np.ndarray | None:
     except ImportError:
         logger.warning("peer skipped: moderngl is not installed (pip install moderngl)")
         return None
-    try:
-        ctx = (
-            moderngl.create_standalone_context(backend="egl")
-            if os.environ.get("PEER_EGL")
-            else (moderngl.create_standalone_context())
-        )
-    except Exception as exc:  # noqa: BLE001 - any GL failure means no peer here
-        logger.warning("peer skipped: no software OpenGL context (%s)", exc)
+    ctx = None
+    errors = []
+    # Headless first (EGL with Mesa's llvmpipe), then an X display if there is one.
+    for kwargs in ({"backend": "egl"}, {}):
+        try:
+            ctx = moderngl.create_standalone_context(**kwargs)
+            break
+        except Exception as exc:  # noqa: BLE001 - any GL failure means try the next way
+            errors.append(str(exc))
+    if ctx is None:
+        logger.warning("peer skipped: no software OpenGL context (%s)", "; ".join(errors))
         return None
     from sensors.shapes import actor_parts, concat_parts, lamp_parts
 
