@@ -5,7 +5,9 @@ At each agent tick it
    next lane or the oncoming lane when the gap allows) or to make way for an emergency vehicle;
 2. finds the leader on that path: the nearest body inside the path's corridor now or, by a
    constant-velocity prediction, within the next seconds (cut-ins, crossing pedestrians), plus
-   virtual stops where it must give way (junction gap acceptance, leaving a parking space);
+   virtual stops where it must give way (junction gap acceptance, leaving a parking space, a red
+   or yellow light it can stop for, a stop sign until it has halted there, pedestrians on or
+   stepping onto a crossing of its route);
 3. plans speed with IDM towards the curvature-limited speed limit, and returns six waypoints
    0.5 s apart along the path with its own smooth control (pure pursuit and a jerk-limited
    acceleration command), so its drives are comfortable while the waypoints stay the label.
@@ -19,8 +21,8 @@ import numpy as np
 
 from agent.base import RouteInfo
 from sim.dynamics import BicycleParams
-from sim.geometry import world_to_local
-from sim.roads import LaneKind, MapData
+from sim.geometry import points_in_polygon, world_to_local
+from sim.roads import LaneKind, LineKind, MapData
 from sim.route import Route
 from sim.types import (
     EGO_LWH,
@@ -29,6 +31,7 @@ from sim.types import (
     PLAN_STEPS,
     ActorKind,
     Control,
+    LightState,
     Observation,
     Plan,
     WorldState,
@@ -51,9 +54,12 @@ class ExpertConfig:
     lat_accel: float = 2.2
     corridor_margin: float = 0.45
     predict_times: tuple[float, ...] = (0.5, 1.0, 1.5, 2.0, 2.5, 3.0)
-    junction_clear_margin: float = 2.0
+    junction_clear_margin: float = 1.0  # s between our rear leaving a conflict point and a foe reaching it
+    junction_lead_margin: float = 0.3  # s between a foe leaving a conflict point and our front reaching it
     overtake_min_speed_ratio: float = 0.5
     caution_speed: float = 7.0  # next to stopped queues or parked cars, where someone may pull out
+    stop_line_margin: float = 1.0  # front bumper to the stop line (or crossing) when halted there
+    crossing_reach: float = 4.5  # lateral distance within which a pedestrian walking towards us counts
 
 
 @dataclass
@@ -84,6 +90,10 @@ class ExpertAgent:
         self._offset_side = 0.0  # lateral shift currently applied (m, left positive)
         self._shift: tuple[float, float, float] | None = None  # (start, end, offset) in route stations
         self._in_junction = False
+        self._stops = self._route_stop_lines()
+        self._crossings = self._route_crossings()
+        self._halted: set[int] = set()  # stop signs already obeyed
+        self._yellow_go: set[int] = set()  # yellow lights too close to stop for
 
     # ------------------------------------------------------------------ main step
     def act(self, obs: Observation) -> Plan:
@@ -95,10 +105,10 @@ class ExpertAgent:
         s_ego = float(self.route.stations[self._index])
         self._update_shift(world, s_ego)
         path, stations, speed_limits = self._path(s_ego)
-        obstacles = self._give_way(world, path, stations, s_ego)
+        target = self._target_speeds(path, stations, speed_limits)
+        obstacles = self._give_way(world, path, stations, s_ego, target)
         # Inside a junction we commit: crossing traffic yields to us rather than us stopping in its way.
         obstacles += self._obstacles(world, path, stations, predict=not self._in_junction)
-        target = self._target_speeds(path, stations, speed_limits)
         if self._beside_stationary_vehicles(world):
             target = np.minimum(target, self.config.caution_speed)
         accel = self._idm(ego.speed, target, obstacles, stations)
@@ -339,49 +349,155 @@ class ExpertAgent:
         return out
 
     def _give_way(
-        self, world: WorldState, path: np.ndarray, stations: np.ndarray, s_ego: float
+        self, world: WorldState, path: np.ndarray, stations: np.ndarray, s_ego: float, target: np.ndarray
     ) -> list[_Obstacle]:
-        """Virtual stops: junction gap acceptance and leaving a parking space."""
+        """Virtual stops: junction gap acceptance, leaving a parking space, signs and crossings."""
         out = []
-        stop = self._junction_stop(world, path, stations)
+        stop = self._junction_stop(world, path, stations, target)
         if stop is not None:
             out.append(_Obstacle(stop, 0.0))
         park = self._parking_stop(world, s_ego)
         if park is not None:
             out.append(_Obstacle(park, 0.0))
+        out += self._sign_stops(world, s_ego)
+        out += self._crossing_stops(world, s_ego)
         return out
 
-    def _junction_stop(self, world: WorldState, path: np.ndarray, stations: np.ndarray) -> float | None:
+    # ------------------------------------------------------------------ signs and crossings
+    def _route_stop_lines(self) -> list[tuple[int, float]]:
+        """(stop line index, route station of the line) for the stop lines the route drives over."""
+        out = []
+        r = self.route
+        for n, stop in enumerate(self.map.stop_lines):
+            on_lane = np.flatnonzero(r.lanes == stop.lane)
+            if len(on_lane) == 0 or on_lane[-1] >= len(r.waypoints) - 2:
+                continue
+            centre = stop.segment.mean(axis=0)
+            k = on_lane[np.argmin(np.linalg.norm(r.waypoints[on_lane] - centre, axis=1))]
+            h = r.headings[k]
+            along = float(np.dot(centre - r.waypoints[k], [np.cos(h), np.sin(h)]))
+            out.append((n, float(r.stations[k]) + along))
+        return out
+
+    def _route_crossings(self) -> list[tuple[np.ndarray, float]]:
+        """(polygon, route station where the route enters it) for the crossings on the route."""
+        out = []
+        for polygon in self.map.polylines_of(LineKind.CROSSING):
+            inside = np.flatnonzero(points_in_polygon(self.route.waypoints, polygon))
+            if len(inside):
+                out.append((polygon, float(self.route.stations[inside[0]])))
+        return out
+
+    def _line_gap(self, s_line: float, s_ego: float) -> float:
+        """Obstacle station that halts the front bumper `stop_line_margin` before a line at s_line."""
+        front = EGO_REAR_AXLE_TO_CENTRE + EGO_LWH[0] / 2
+        return max(s_line - s_ego - front - self.config.stop_line_margin + self.config.stop_gap, 0.0)
+
+    def _sign_stops(self, world: WorldState, s_ego: float) -> list[_Obstacle]:
+        """Red lights, yellow lights we can stop for, and stop signs we have not halted at yet."""
+        c = self.config
+        front = EGO_REAR_AXLE_TO_CENTRE + EGO_LWH[0] / 2
+        v = max(world.ego.speed, 0.0)
+        out = []
+        for n, s_line in self._stops:
+            d = s_line - s_ego - front  # front bumper to the line
+            if d < -0.5 or d > c.horizon:
+                continue
+            stop = self.map.stop_lines[n]
+            if stop.signal and len(world.lights) > n:
+                light = int(world.lights[n])
+                if light == LightState.GREEN:
+                    self._yellow_go.discard(n)
+                elif light == LightState.YELLOW and n not in self._yellow_go:
+                    if v * v / (2 * max(d - c.stop_line_margin, 0.1)) > c.comfort_decel * 1.2:
+                        self._yellow_go.add(n)  # too close to stop comfortably: clear the junction
+                if light == LightState.RED or (light == LightState.YELLOW and n not in self._yellow_go):
+                    out.append(_Obstacle(self._line_gap(s_line, s_ego), 0.0))
+                    continue
+            if stop.stop_sign and n not in self._halted:
+                if v < 0.05 and d < 3.0:
+                    self._halted.add(n)
+                else:
+                    out.append(_Obstacle(self._line_gap(s_line, s_ego), 0.0))
+        return out
+
+    def _crossing_stops(self, world: WorldState, s_ego: float) -> list[_Obstacle]:
+        """A halt before a crossing of the route on which, or at whose kerb, a pedestrian is in or
+        walking towards our path, until they are clear of it. Never on the crossing itself."""
+        a = world.actors
+        peds = np.flatnonzero(a.kind == int(ActorKind.PEDESTRIAN))
+        if len(peds) == 0 or not self._crossings:
+            return []
+        front = EGO_REAR_AXLE_TO_CENTRE + EGO_LWH[0] / 2
+        half = EGO_LWH[1] / 2 + self.config.corridor_margin + 0.5
+        out = []
+        for polygon, s_enter in self._crossings:
+            d = s_enter - s_ego - front
+            if d < 0.0 or d > self.config.horizon:
+                continue
+            centre = polygon.mean(axis=0)
+            reach = float(np.max(np.linalg.norm(polygon - centre, axis=1))) + 1.5
+            near = peds[np.linalg.norm(a.xyz[peds, :2] - centre, axis=1) < reach]
+            if len(near) == 0:
+                continue
+            s, lat = self._route_frame(a.xyz[near, :2])
+            k = np.clip(np.searchsorted(self.route.stations, s), 0, len(self.route.headings) - 1)
+            h = self.route.headings[k]
+            v_lat = -a.velocity[near, 0] * np.sin(h) + a.velocity[near, 1] * np.cos(h)
+            inside = np.abs(lat) < half
+            towards = (lat * v_lat < -0.05) & (np.abs(lat) < half + self.config.crossing_reach)
+            if np.any(inside | towards):
+                out.append(_Obstacle(self._line_gap(s_enter, s_ego), 0.0))
+        return out
+
+    def _junction_stop(
+        self, world: WorldState, path: np.ndarray, stations: np.ndarray, target: np.ndarray
+    ) -> float | None:
+        """Gap acceptance before a junction: wait (at the junction's edge) when a moving actor, by a
+        constant-velocity prediction, is near a point of our path through the junction between
+        `junction_lead_margin` s before and `junction_clear_margin` s after we occupy it, driving
+        the speed profile `target` from now."""
         if not self.map.junctions:
             return None
         inside = self.map.in_junction(path)
         front = EGO_REAR_AXLE_TO_CENTRE + EGO_LWH[0] / 2
-        k_front = min(int(np.searchsorted(stations, front)), len(path) - 1)
-        self._in_junction = bool(inside[: k_front + 1][np.asarray(stations[: k_front + 1]) >= -1.0].any())
+        # In the junction once any of our body is (the exact front point: we may wait just outside).
+        body = (stations >= -1.0) & (stations <= front)
+        front_in = self.map.in_junction(_interp_path(path, stations, front)[None])[0]
+        self._in_junction = bool(inside[body].any() or front_in)
         if self._in_junction or not np.any(inside):
             return None
         k_in = int(np.argmax(inside))
         k_out = k_in + int(np.argmin(inside[k_in:])) if not inside[-1] else len(path) - 1
-        s_in, s_out = stations[k_in], stations[k_out]
+        s_in = stations[k_in]
         if s_in > 35.0:
             return None
-        conflict = path[k_in : k_out + 1 : 2]
-        v = world.ego.speed
-        a_max = self.config.max_accel
-        d_in = max(s_in - front, 0.0)
-        d_out = s_out + EGO_LWH[0]
-        # Times to reach and to clear the conflict zone, accelerating from the current speed.
-        t_in = (-v + np.sqrt(v * v + 2 * a_max * d_in)) / a_max
-        t_out = (-v + np.sqrt(v * v + 2 * a_max * d_out)) / a_max + self.config.junction_clear_margin
+        points = np.arange(k_in, k_out + 1, 2)
+        conflict = path[points]
+        # When our front reaches and our rear leaves each conflict point.
+        t_at = _arrival_times(world.ego.speed, stations, target, self.config.max_accel)
+        t_front = np.interp(stations[points] - front, stations, t_at)
+        t_rear = np.interp(stations[points] + EGO_LWH[0] / 2 - EGO_REAR_AXLE_TO_CENTRE, stations, t_at)
+        margin = self.config.junction_clear_margin
         a = world.actors
         moving = np.flatnonzero(a.speed > 0.5)
-        times = np.arange(0.0, t_out + 0.25, 0.25)
+        times = np.arange(0.0, float(t_rear.max()) + margin + 0.25, 0.25)
         for i in moving:
             future = a.xyz[i, :2][None] + a.velocity[i][None] * times[:, None]
-            d = np.min(np.linalg.norm(future[:, None, :] - conflict[None], axis=2), axis=1)
-            hits = times[d < 2.5 + a.lwh[i, 1] / 2]
-            if len(hits) and hits[0] >= t_in - 1.5:
-                return max(s_in - 2.0 - front, 0.0)
+            # The actor's box, grown by our half width and a margin, over each conflict point.
+            heading = a.velocity[i] / max(float(a.speed[i]), 1e-6)
+            rel = conflict[None] - future[:, None, :]
+            along = np.abs(rel @ heading)
+            across = np.abs(rel @ np.array([-heading[1], heading[0]]))
+            grow = EGO_LWH[1] / 2 + 0.4
+            near = (along < a.lwh[i, 0] / 2 + grow) & (across < a.lwh[i, 1] / 2 + grow)
+            hit = near.any(axis=0)
+            if not hit.any():
+                continue
+            first = times[np.argmax(near, axis=0)]
+            last = times[len(times) - 1 - np.argmax(near[::-1], axis=0)]
+            if np.any(hit & (first < t_rear + margin) & (last > t_front - self.config.junction_lead_margin)):
+                return max(s_in - front - self.config.stop_line_margin + self.config.stop_gap, 0.0)
         return None
 
     def _parking_stop(self, world: WorldState, s_ego: float) -> float | None:
@@ -486,6 +602,19 @@ class ExpertAgent:
             capacity = p.max_accel * max(1e-3, 1.0 - v / p.top_speed)
             return Control(steer=steer, throttle=need / capacity, brake=0.0)
         return Control(steer=steer, throttle=0.0, brake=-need / p.max_decel)
+
+
+def _arrival_times(v0: float, stations: np.ndarray, target: np.ndarray, accel: float) -> np.ndarray:
+    """Seconds until the rear axle reaches each station, accelerating at `accel` from v0 up to the
+    speed profile `target` (stations behind us: 0)."""
+    t = np.zeros(len(stations))
+    v = max(v0, 0.0)
+    for k in range(int(np.searchsorted(stations, 0.0)), len(stations) - 1):
+        ds = max(float(stations[k + 1] - max(stations[k], 0.0)), 0.0)
+        v_next = min(np.sqrt(v * v + 2 * accel * ds), max(float(target[k + 1]), 0.5))
+        t[k + 1] = t[k] + ds / max(0.5 * (v + v_next), 0.1)
+        v = v_next
+    return t
 
 
 def _ramp(s: np.ndarray, start: float, end: float, length: float) -> np.ndarray:

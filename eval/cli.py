@@ -10,9 +10,13 @@ from collections.abc import Iterable, Sequence
 from pathlib import Path
 
 from agent.registry import AgentError, make_agent
+from eval.executors import EXECUTORS, Executor, ExecutorError
+from eval.sweep import TABLE_FORMATS, SweepError
 from scenarios.schema import ScenarioFileError, SuiteSpec, load_suite
+from scenarios.sweep import SweepSpec, load_sweep
 
 SUITES_DIR = Path(__file__).resolve().parent.parent / "scenarios" / "suites"
+SWEEPS_DIR = SUITES_DIR.parent / "sweeps"
 EXIT_BAD_INPUT = 2
 EXIT_BELOW_THRESHOLD = 3
 
@@ -33,6 +37,23 @@ def resolve_suite(name: str) -> SuiteSpec:
         names = ", ".join(sorted(p.stem for p in SUITES_DIR.glob("*.toml")))
         raise UsageError(f"--suite {name}: no such suite or file; shipped suites: {names}")
     return load_suite(path)
+
+
+def resolve_sweep(name: str) -> SweepSpec:
+    """A sweep file, or a shipped sweep by name (cut_in, emergency_brake, overtake)."""
+    path = Path(name)
+    if not path.exists():
+        path = SWEEPS_DIR / f"{name}.toml"
+    if not path.exists():
+        names = ", ".join(sorted(p.stem for p in SWEEPS_DIR.glob("*.toml")))
+        raise UsageError(f"sweep {name}: no such sweep or file; shipped sweeps: {names}")
+    return load_sweep(path)
+
+
+def _executor(args: argparse.Namespace) -> Executor:
+    from eval.executors import make_executor
+
+    return make_executor(args.executor, args.workers, args.ray_address)
 
 
 def _route_filter(suite: SuiteSpec, routes: str | None) -> list:
@@ -69,6 +90,7 @@ def cmd_drive(args: argparse.Namespace) -> int:
     suite = resolve_suite(args.suite)
     specs = _route_filter(suite, args.routes)
     make_agent(args.agent, args.checkpoint)  # fail fast on a bad agent or checkpoint
+    executor = _executor(args)
     factory = functools.partial(make_agent, args.agent, args.checkpoint)
     seed = suite.seed if args.seed is None else args.seed
     jobs = [
@@ -77,7 +99,7 @@ def cmd_drive(args: argparse.Namespace) -> int:
         )
         for i, spec in enumerate(specs)
     ]
-    summary = run_suite(jobs, Path(args.out), workers=args.workers, progress=_progress)
+    summary = run_suite(jobs, Path(args.out), executor, progress=_progress).summary
     print(format_summary(summary))
     below = (args.fail_under_ds is not None and summary.driving_score < args.fail_under_ds) or (
         args.fail_under_sr is not None and summary.success_rate * 100 < args.fail_under_sr
@@ -90,6 +112,30 @@ def cmd_drive(args: argparse.Namespace) -> int:
         )
         return EXIT_BELOW_THRESHOLD
     return 0
+
+
+def cmd_sweep(args: argparse.Namespace) -> int:
+    from eval.sweep import run_sweep
+
+    spec = resolve_sweep(args.file)
+    agent = args.agent or spec.agent
+    checkpoint = args.checkpoint if args.checkpoint is not None else spec.checkpoint
+    make_agent(agent, checkpoint)  # fail fast on a bad agent or checkpoint
+    executor = _executor(args)
+    result = run_sweep(
+        spec, Path(args.out), executor, agent, checkpoint, progress=_progress, table_format=args.table
+    )
+    print(result.text.split("\n## Along each axis")[0].rstrip())
+    print(f"\nwrote {Path(args.out) / 'summary.md'}, {result.table} and {len(result.heatmaps)} heat map(s)")
+    return 0
+
+
+def _executor_options(parser: argparse.ArgumentParser, workers: int | None, workers_help: str) -> None:
+    parser.add_argument("--executor", choices=EXECUTORS, default="local", help="where routes run (local)")
+    parser.add_argument("--workers", type=int, default=workers, help=workers_help)
+    parser.add_argument(
+        "--ray-address", default=None, help="a running Ray cluster (auto, HOST:6379, ray://HOST:10001)"
+    )
 
 
 def cmd_collect(args: argparse.Namespace) -> int:
@@ -132,11 +178,21 @@ def build_parser() -> argparse.ArgumentParser:
     drive.add_argument("--suite", required=True, help="dev10, smoke, base, or a suite / scenario TOML file")
     drive.add_argument("--out", required=True, help="run directory (rerunning into it resumes)")
     drive.add_argument("--seed", type=int, default=None, help="suite seed (default: the suite file's)")
-    drive.add_argument("--workers", type=int, default=1, help="worker processes, one route each")
+    _executor_options(drive, 1, "routes at a time, one worker process or Ray task each (default 1)")
     drive.add_argument("--routes", default=None, help="comma-separated route ids to run")
     drive.add_argument("--fail-under-ds", type=float, default=None, help="exit 3 when DS is below")
     drive.add_argument("--fail-under-sr", type=float, default=None, help="exit 3 when SR (%%) is below")
     drive.set_defaults(func=cmd_drive)
+    sweep = sub.add_parser("sweep", help="drive every point of a scenario sweep; find where the agent fails")
+    sweep.add_argument(
+        "file", help="a sweep TOML file, or a shipped sweep: cut_in, emergency_brake, overtake"
+    )
+    sweep.add_argument("--out", required=True, help="run directory (rerunning into it resumes)")
+    _executor_options(sweep, None, "routes at a time (default: the cores, or the Ray cluster's CPUs)")
+    sweep.add_argument("--agent", default=None, help="instead of the sweep file's agent")
+    sweep.add_argument("--checkpoint", default=None, help="instead of the sweep file's checkpoint")
+    sweep.add_argument("--table", choices=TABLE_FORMATS, default=None, help="records table (default parquet)")
+    sweep.set_defaults(func=cmd_sweep)
 
     collect = sub.add_parser("collect", help="log expert drives of randomised training variants")
     collect.add_argument("--suite", default="train", help="the randomised training suite: train")
@@ -157,12 +213,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     logging.basicConfig(
         level=logging.DEBUG if args.verbose else logging.WARNING, format="%(levelname)s %(name)s: %(message)s"
     )
-    if getattr(args, "workers", 1) < 1:
+    workers = getattr(args, "workers", 1)
+    if workers is not None and workers < 1:
         print("sparc-sim: error: --workers must be at least 1", file=sys.stderr)
         return EXIT_BAD_INPUT
     try:
         return int(args.func(args))
-    except (UsageError, ScenarioFileError, AgentError) as error:
+    except (UsageError, ScenarioFileError, AgentError, ExecutorError, SweepError) as error:
         print(f"sparc-sim: error: {error}", file=sys.stderr)
         return EXIT_BAD_INPUT
 

@@ -267,8 +267,8 @@ def _row(cells: Sequence[str]) -> str:
     return "| " + " | ".join(cells) + " |"
 
 
-def format_summary(summary: SuiteSummary) -> str:
-    """Markdown tables: the suite's Bench2Drive figures, then one row per planned route."""
+def format_summary(summary: SuiteSummary, per_route: bool = True) -> str:
+    """Markdown tables: the suite's Bench2Drive figures, then (per_route) one row per planned route."""
     lines = [
         "# Bench2Drive summary",
         "",
@@ -283,6 +283,10 @@ def format_summary(summary: SuiteSummary) -> str:
         f"| Efficiency | {_fmt(summary.efficiency, 1, ' %')} |",
         f"| Comfort | {_fmt(summary.comfort, 100, ' %')} |",
         f"| Routes evaluated | {summary.evaluated} / {summary.planned} |",
+    ]
+    if not per_route:
+        return "\n".join(lines) + "\n"
+    lines += [
         "",
         _row(
             (

@@ -1,8 +1,9 @@
-"""The closed-loop runner: one route end to end, and a suite of routes over a pool of workers.
+"""The closed-loop runner: one route end to end, and a suite of routes on an executor.
 
 One tick (DESIGN.md): the world at 20 Hz, the agent at 10 Hz, the tracker every tick, the
-monitors every tick. Each route runs in its own worker process; its record and ego log are
-written atomically the moment it finishes, so an interrupted run resumes where it stopped.
+monitors every tick. `run_route` drives one route and hands back its record; executors
+(`eval.executors`) run it in worker processes, and the driver writes each record and ego log
+atomically the moment it arrives, so an interrupted run resumes where it stopped.
 """
 
 from __future__ import annotations
@@ -11,12 +12,10 @@ import logging
 import time
 import traceback
 import zlib
-from collections.abc import Callable, Iterable, Sequence
-from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
-from multiprocessing import get_context
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -24,12 +23,15 @@ from agent.base import Agent, RouteInfo
 from eval.infractions import RouteMeta, default_save_name
 from eval.monitors import RouteMonitor, junction_completion
 from eval.results import load_records, write_metric_info, write_outputs, write_record
-from eval.scoring import SuiteSummary
+from eval.scoring import ABILITIES, SuiteSummary
 from scenarios.library import build
 from scenarios.schema import ScenarioSpec
 from sim.closed_loop import ClosedLoop
 from sim.scene import Scene
 from sim.types import Observation, Plan, WorldState
+
+if TYPE_CHECKING:
+    from eval.executors import Executor
 
 logger = logging.getLogger(__name__)
 
@@ -125,14 +127,19 @@ class ObservationBuilder:
         )
 
 
-@dataclass
+@dataclass(frozen=True)
 class RouteOutcome:
+    """What a worker hands back for one route: the record and ego log to write, or, when the route
+    could not even be set up, no record and the error. Plain data (errors as text, since libsumo's
+    exceptions do not pickle), so it crosses process and Ray boundaries."""
+
     route_id: str
     record: dict[str, Any] | None
+    metric_info: dict[str, Any] = field(default_factory=dict)
+    save_name: str = ""
     error: str | None = None
     wall_time: float = 0.0
     ticks: int = 0
-    extras: dict[str, Any] = field(default_factory=dict)
 
 
 def _plan_is_finite(plan: Plan) -> bool:
@@ -141,10 +148,11 @@ def _plan_is_finite(plan: Plan) -> bool:
     return bool(np.all(np.isfinite(plan.waypoints)))
 
 
-def drive(job: RouteJob) -> RouteOutcome:
-    """Drive one route in this process and write its record and ego log. Never raises for a route
-    that fails: an agent error is `Failed - Agent crashed`, a simulation error or an exceeded wall
-    budget `Failed - Simulation crashed`, each with the error in the record's meta."""
+def _last_line(error: str) -> str:
+    return error.strip().splitlines()[-1]
+
+
+def _drive(job: RouteJob) -> RouteOutcome:
     start = time.perf_counter()
     spec = seeded_spec(job)
     root = route_seed(job.suite_seed, job.spec.route_id, job.repetition)
@@ -186,7 +194,7 @@ def drive(job: RouteJob) -> RouteOutcome:
                 break
             world = loop.advance(plan)
             if time.perf_counter() - start > job.wall_budget:
-                crash, error = "Simulation crashed", f"wall-clock budget of {job.wall_budget:.0f} s exceeded"
+                crash, error = "Simulation crashed", f"wall-clock budget of {job.wall_budget:g} s exceeded"
     except Exception:  # noqa: BLE001 - a failure of ours, not the agent's
         crash, error = "Simulation crashed", traceback.format_exc(limit=8)
     finally:
@@ -194,57 +202,94 @@ def drive(job: RouteJob) -> RouteOutcome:
     wall = time.perf_counter() - start
     record = monitor.finish(duration_system=round(wall, 3), crash_reason=crash)
     if error is not None:
-        record.setdefault("meta", {})["error"] = error.strip().splitlines()[-1]
-        logger.warning("route %s: %s", meta.route_id, error.strip().splitlines()[-1])
-    write_metric_info(job.run_dir, meta.save_name, monitor.metric_info)
-    write_record(job.run_dir, record)
-    return RouteOutcome(meta.route_id, record, error, wall, monitor.ticks)
+        record.setdefault("meta", {})["error"] = _last_line(error)
+        logger.warning("route %s: %s", meta.route_id, _last_line(error))
+    return RouteOutcome(
+        meta.route_id, record, monitor.metric_info, meta.save_name, error, wall, monitor.ticks
+    )
 
 
-def _drive_safely(job: RouteJob) -> RouteOutcome:
-    """Pool entry point: even a failure to set the route up comes back as text, never as an
-    exception object (libsumo's do not pickle)."""
+def run_route(job: RouteJob) -> RouteOutcome:
+    """Drive one route in this process and return its record and ego log; write nothing. The
+    function every executor runs, one route per task. Never raises: an agent error is `Failed -
+    Agent crashed`, a simulation error or an exceeded wall budget `Failed - Simulation crashed`, each
+    with the error in `record["meta"]["error"]`; a route that cannot be set up comes back without a
+    record and with the traceback as text."""
     try:
-        return drive(job)
+        return _drive(job)
     except Exception:  # noqa: BLE001
-        return RouteOutcome(job.meta_route_id, None, traceback.format_exc(limit=8))
+        return RouteOutcome(job.meta_route_id, None, error=traceback.format_exc(limit=8))
+
+
+def write_outcome(run_dir: Path, outcome: RouteOutcome) -> None:
+    """Write a finished route's ego log, then its record (each atomically); nothing without a record."""
+    if outcome.record is None:
+        logger.error("route %s could not run: %s", outcome.route_id, outcome.error)
+        return
+    write_metric_info(run_dir, outcome.save_name, outcome.metric_info)
+    write_record(run_dir, outcome.record)
+
+
+def drive(job: RouteJob) -> RouteOutcome:
+    """Drive one route in this process and write its record and ego log (`run_route` + `write_outcome`)."""
+    outcome = run_route(job)
+    write_outcome(job.run_dir, outcome)
+    return outcome
+
+
+def stopped_outcome(job: RouteJob, error: str, wall_time: float) -> RouteOutcome:
+    """The record of a route its executor had to stop (killed past its wall budget, or its worker
+    process died): `Failed - Simulation crashed` with no progress and `error` in the record's meta."""
+    scene = build(seeded_spec(job))
+    meta = route_meta(job, scene)
+    monitor = RouteMonitor(scene.route, scene.map, meta)
+    record = monitor.finish(duration_system=round(wall_time, 3), crash_reason="Simulation crashed")
+    record["meta"]["error"] = error
+    logger.warning("route %s: %s", meta.route_id, error)
+    return RouteOutcome(meta.route_id, record, monitor.metric_info, meta.save_name, error, wall_time)
+
+
+def plan_meta(job: RouteJob) -> RouteMeta:
+    """The planned route's meta without driving it; the scene is built only where the meta needs it
+    (the first junction of Traffic_Signs routes)."""
+    needs_scene = job.spec.type in ABILITIES["Traffic_Signs"]
+    return route_meta(job, build(seeded_spec(job)) if needs_scene else None)
+
+
+@dataclass(frozen=True)
+class SuiteRun:
+    """A finished `run_suite`: the summary, the planned routes and the records they have."""
+
+    summary: SuiteSummary
+    metas: tuple[RouteMeta, ...]
+    records: tuple[dict[str, Any], ...]
 
 
 def run_suite(
     jobs: Sequence[RouteJob],
     run_dir: Path,
-    workers: int = 1,
+    executor: Executor,
     progress: Callable[[Iterable[RouteOutcome], int], Iterable[RouteOutcome]] | None = None,
     sensors: Sequence[str] = (),
-) -> SuiteSummary:
-    """Run every job without a valid record in run_dir, then write results.json, merged.json and
-    summary.md. Routes run in worker processes when workers > 1."""
+) -> SuiteRun:
+    """Run every job without a valid record in run_dir on `executor`, writing each record the moment
+    it arrives, then write results.json, merged.json and summary.md."""
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
-    metas = [route_meta(job, build(seeded_spec(job))) for job in jobs]
+    metas = tuple(plan_meta(job) for job in jobs)
     loaded = load_records(run_dir, metas)
     todo = [job for job in jobs if job.meta_route_id not in loaded.done]
-    outcomes = _execute(todo, workers)
+    outcomes: Iterable[RouteOutcome] = _written(executor.run(todo), run_dir)
     if progress is not None:
         outcomes = progress(outcomes, len(todo))
-    for outcome in outcomes:
-        if outcome.record is None:
-            logger.error("route %s could not run: %s", outcome.route_id, outcome.error)
+    for _ in outcomes:
+        pass
     final = load_records(run_dir, metas)
-    return write_outputs(run_dir, metas, list(final.records), sensors)
+    summary = write_outputs(run_dir, metas, list(final.records), sensors)
+    return SuiteRun(summary, metas, final.records)
 
 
-def _execute(jobs: Sequence[RouteJob], workers: int) -> Iterable[RouteOutcome]:
-    if workers <= 1 or len(jobs) <= 1:
-        for job in jobs:
-            yield _drive_safely(job)
-        return
-    # One route per task; fresh worker processes (spawn) keep one simulator per process.
-    with ProcessPoolExecutor(
-        max_workers=workers, mp_context=get_context("spawn"), max_tasks_per_child=1
-    ) as pool:
-        pending: set[Future] = {pool.submit(_drive_safely, job) for job in jobs}
-        while pending:
-            finished, pending = wait(pending, return_when=FIRST_COMPLETED)
-            for future in finished:
-                yield future.result()
+def _written(outcomes: Iterable[RouteOutcome], run_dir: Path) -> Iterator[RouteOutcome]:
+    for outcome in outcomes:
+        write_outcome(run_dir, outcome)
+        yield outcome

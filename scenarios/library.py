@@ -308,7 +308,17 @@ def build_hard_break(spec: ScenarioSpec) -> Scene:
     route = build_route(m, spec.route_id, lane_path(m, keys, 5.0, length))
     ego = _ego_at(route, 5.0)
     path = _lane_path_points(m, keys)
-    lead = PathActor(1, ActorKind.CAR, path, s=40.0, v=0.0, target_v=limit * 0.8, accel=1.5)
+    cruise = limit * 0.8
+    headway = spec.param("headway")
+    if np.isfinite(headway):
+        # Already following: ego and lead at the cruise speed, `headway` s of bumper gap apart.
+        ego = _ego_at(route, 5.0, speed=cruise)
+        stations = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(path, axis=0), axis=1))])
+        s_ego = float(stations[np.argmin(np.linalg.norm(path - ego.xy, axis=1))])
+        gap = EGO_REAR_AXLE_TO_CENTRE + EGO_LWH[0] / 2 + headway * cruise + ACTOR_SIZE[ActorKind.CAR][0] / 2
+        lead = PathActor(1, ActorKind.CAR, path, s=s_ego + gap, v=cruise, target_v=cruise, accel=1.5)
+    else:
+        lead = PathActor(1, ActorKind.CAR, path, s=40.0, v=0.0, target_v=cruise, accel=1.5)
     behaviours: list[Behaviour] = [
         _TimedHardBrake(lead, spec.param("trigger_time") / spec.trigger_scale, spec.param("decel"))
     ]
@@ -366,7 +376,12 @@ def build_hazard_side_lane(spec: ScenarioSpec, two_ways: bool = False) -> Scene:
     behaviours: list[Behaviour] = [
         FollowPath(cyclists),
         OvertakeZone(
-            route, s0 - 5.0, s0 + 60.0 + speed * 20, timeout=spec.param("timeout"), opposite_lane=two_ways
+            route,
+            s0 - 5.0,
+            s0 + 6.0,
+            timeout=spec.param("timeout"),
+            opposite_lane=two_ways,
+            obstacles=tuple(cyclists),
         ),
     ]
     vehicles, flows = _side_traffic(spec, rng, layout, m, lanes, two_ways, limit)
@@ -465,7 +480,7 @@ def build_parking_exit(spec: ScenarioSpec) -> Scene:
     drive_keys = _keys_along(layout, lanes - 1)
     start_s = 30.0
     legs = [
-        Leg(m.lane_index[park_keys[0]], start_s - EGO_REAR_AXLE_TO_CENTRE, start_s + 1.0, change_length=11.0)
+        Leg(m.lane_index[park_keys[0]], start_s - EGO_REAR_AXLE_TO_CENTRE, start_s + 1.0, change_length=9.0)
     ]
     legs += lane_path(m, [k for k in drive_keys], 0.0, None)
     legs[-1] = Leg(legs[-1].lane, legs[-1].s_from, min(legs[-1].s_to, length))
@@ -704,7 +719,11 @@ SCENARIO_TYPES: dict[str, ScenarioType] = {
             {"trigger_distance": (5.0, 60.0, 25.0), "speed_diff": (-8.0, 8.0, 0.0)},
         ),
         ScenarioType(
-            "HardBreakRoute", build_hard_break, {"trigger_time": (4.0, 30.0, 14.0), "decel": (3.0, 9.0, 6.0)}
+            "HardBreakRoute",
+            build_hard_break,
+            # headway: none (inf) starts ego and lead from rest 35 m apart; a finite one starts both
+            # at speed that many seconds apart, and a short trigger_time brakes before the ego adapts.
+            {"trigger_time": (0.5, 30.0, 14.0), "decel": (3.0, 9.0, 6.0), "headway": (0.3, 4.0, np.inf)},
         ),
         ScenarioType(
             "HazardAtSideLane",
@@ -732,7 +751,7 @@ SCENARIO_TYPES: dict[str, ScenarioType] = {
         ScenarioType(
             "ParkingExit",
             build_parking_exit,
-            {"gap_front": (3.0, 10.0, 5.0), "flow_gap": (20.0, 200.0, 60.0)},
+            {"gap_front": (4.0, 10.0, 5.5), "flow_gap": (20.0, 200.0, 60.0)},
         ),
         ScenarioType(
             "ParkingCrossingPedestrian",
@@ -760,3 +779,9 @@ SCENARIO_TYPES: dict[str, ScenarioType] = {
 def build(spec: ScenarioSpec) -> Scene:
     """The Scene of a validated ScenarioSpec."""
     return SCENARIO_TYPES[spec.type].builder(spec)
+
+
+# Types that need the SUMO backend (signalised junctions, pedestrians on crossings).
+from scenarios.signalized import SIGNALIZED_TYPES  # noqa: E402
+
+SCENARIO_TYPES.update({t.name: t for t in SIGNALIZED_TYPES})

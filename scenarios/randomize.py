@@ -18,8 +18,11 @@ def random_variant(index: int, seed: int = TRAIN_SEED_BASE, types: list[str] | N
     names = types or sorted(t for t, s in SCENARIO_TYPES.items() if s.backend == "highway")
     type_name = names[index % len(names)]
     rng = np.random.default_rng([seed, index])
+    # Open-ended parameters (an infinite bound means "off") keep their defaults.
     params = {
-        key: float(rng.uniform(low, high)) for key, (low, high, _) in SCENARIO_TYPES[type_name].params.items()
+        key: float(rng.uniform(low, high))
+        for key, (low, high, _) in SCENARIO_TYPES[type_name].params.items()
+        if np.isfinite(low) and np.isfinite(high)
     }
     kind = WEATHERS[int(rng.integers(len(WEATHERS)))]
     weather = WeatherSpec(kind=kind, intensity=float(rng.uniform(0.3, 1.0)) if kind != "clear" else 0.0)

@@ -85,6 +85,9 @@ class ScenarioSpec(_Strict):
     def _check_params(self) -> ScenarioSpec:
         from scenarios.library import SCENARIO_TYPES
 
+        needs = SCENARIO_TYPES[self.type].backend
+        if needs != "highway" and self.backend != needs:
+            raise ValueError(f'backend: {self.type} needs backend = "{needs}"')
         allowed = SCENARIO_TYPES[self.type].params
         for key, value in self.params.items():
             if key not in allowed:
@@ -141,6 +144,7 @@ class SuiteSpec(_Strict):
                     ScenarioSpec(
                         route_id=f"{self.name}_{t}_{v.suffix}",
                         type=t,
+                        backend=SCENARIO_TYPES[t].backend if t in SCENARIO_TYPES else "highway",
                         seed=self.seed + 1000 * n + k,
                         road=v.road,
                         traffic=v.traffic,

@@ -657,7 +657,8 @@ def four_way_junction(
             t = np.array([np.cos(h), np.sin(h)])
             n = np.array([-t[1], t[0]])
             road_half = lanes * lane_width
-            near, far_ = half + 0.5, half + 3.5
+            # Inside the junction box along its border: just past the stop line, where SUMO puts it.
+            near, far_ = half - 3.0, half
             polygon = np.stack(
                 [
                     t * near + n * road_half,

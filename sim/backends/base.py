@@ -13,7 +13,7 @@ from typing import Protocol
 import numpy as np
 
 from sim.roads import MapData, RoadLayout
-from sim.types import ActorArray, ActorKind, EgoState
+from sim.types import ActorArray, ActorKind, EgoState, LightState
 
 LaneKey = tuple[str, str, int]
 
@@ -47,14 +47,95 @@ class FlowSpec:
 
 
 @dataclass(frozen=True)
+class PedestrianSpec:
+    """A pedestrian walking from `start` to `end` (world xy, on or next to the walkable network: the
+    sidewalks and crossings) at `speed`: it sets off at `depart` s or, when `trigger_distance` is set,
+    once the ego is that close to `start`. Only the SUMO backend models pedestrians."""
+
+    start: tuple[float, float]
+    end: tuple[float, float]
+    speed: float = 1.3
+    depart: float = 0.0
+    trigger_distance: float | None = None
+
+
+@dataclass(frozen=True)
+class SignalPhase:
+    """One phase of a signal plan: its duration and a LightState per map stop line (the states of
+    stop lines without a signal are ignored)."""
+
+    duration: float
+    states: tuple[LightState, ...]
+
+
+@dataclass(frozen=True)
+class SignalPlan:
+    """A fixed-time program for the traffic lights of a map, repeated; `offset` is the time into the
+    cycle at simulation time 0."""
+
+    phases: tuple[SignalPhase, ...]
+    offset: float = 0.0
+
+    @property
+    def cycle(self) -> float:
+        return sum(p.duration for p in self.phases)
+
+    def phase_at(self, time: float) -> tuple[int, float]:
+        """The phase running at `time` and the seconds it has left."""
+        t = (time + self.offset) % self.cycle
+        for k, phase in enumerate(self.phases):
+            if t < phase.duration:
+                return k, phase.duration - t
+            t -= phase.duration
+        return len(self.phases) - 1, 0.0
+
+    def states_at(self, time: float) -> np.ndarray:
+        """(S,) LightState per stop line at `time`."""
+        return np.array(self.phases[self.phase_at(time)[0]].states, dtype=np.int8)
+
+    @staticmethod
+    def two_phase(
+        map_data: MapData,
+        green: tuple[float, float] = (20.0, 20.0),
+        yellow: float = 3.0,
+        all_red: float = 2.0,
+        offset: float = 0.0,
+    ) -> SignalPlan:
+        """The usual plan of a crossroads: the signalised stop lines whose lanes run east-west (within
+        45 degrees) are green first, then those running north-south, each followed by yellow and an
+        all-red clearance. Stop lines without a signal stay OFF."""
+        stops = map_data.stop_lines
+        axis = [abs(np.cos(map_data.lanes[stop.lane].headings[-1])) >= np.sqrt(0.5) for stop in stops]
+
+        def states(go: bool, light: LightState) -> tuple[LightState, ...]:
+            return tuple(
+                LightState.OFF if not stop.signal else light if a == go else LightState.RED
+                for stop, a in zip(stops, axis, strict=True)
+            )
+
+        red = tuple(LightState.RED if stop.signal else LightState.OFF for stop in stops)
+        phases = []
+        for go, duration in ((True, green[0]), (False, green[1])):
+            phases += [
+                SignalPhase(duration, states(go, LightState.GREEN)),
+                SignalPhase(yellow, states(go, LightState.YELLOW)),
+                SignalPhase(all_red, red),
+            ]
+        return SignalPlan(tuple(phases), offset)
+
+
+@dataclass(frozen=True)
 class TrafficSpec:
     """Background traffic: vehicles present at the start and flows. `seed` drives the backend's own
-    randomness (IDM parameters, route choices, flow jitter)."""
+    randomness (IDM parameters, route choices, flow jitter). `pedestrians` and `signals` (the traffic
+    lights' program; None: `SignalPlan.two_phase` where the map has signals) need the SUMO backend."""
 
     vehicles: tuple[SpawnSpec, ...]
     seed: int
     flows: tuple[FlowSpec, ...] = ()
     lane_change: bool = True
+    pedestrians: tuple[PedestrianSpec, ...] = ()
+    signals: SignalPlan | None = None
 
 
 @dataclass(frozen=True)

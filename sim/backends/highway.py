@@ -366,6 +366,8 @@ class HighwayEnvBackend:
         self._next_id = 1000
 
     def reset(self, layout: RoadLayout, map_data: MapData, traffic: TrafficSpec, ego: EgoState) -> None:
+        if traffic.pedestrians or traffic.signals is not None:
+            raise ValueError("highway-env models neither pedestrians nor traffic lights: use backend 'sumo'")
         self._map = map_data
         self.road = IndexedRoad(build_network(layout), np.random.RandomState(traffic.seed))
         self._kind, self._ids, self._placed, self._placed_meta = {}, {}, {}, {}

@@ -36,6 +36,7 @@ def test_shipped_suites_load():
         "2091",
         "27494",
         "17569",
+        "28198",
     ]
     assert len(load_suite(SUITES / "smoke.toml").routes) == 2
     base = load_suite(SUITES / "base.toml")
