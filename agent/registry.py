@@ -30,8 +30,12 @@ def make_agent(name: str, checkpoint: str | None = None) -> Agent:
         return ConstantVelocityAgent()
     if name in ("sparcad", "camera-only"):
         from agent.sparcad import make_agent as make_sparcad
+        from agent.sparcad.checkpoint import CheckpointError
 
-        return make_sparcad(name, checkpoint)
+        try:
+            return make_sparcad(name, checkpoint)
+        except CheckpointError as exc:
+            raise AgentError(f"--checkpoint: {exc}") from None
     if ":" in name:
         module_name, _, class_name = name.partition(":")
         try:

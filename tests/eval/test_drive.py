@@ -78,3 +78,13 @@ def test_bad_input_is_one_line_and_exit_2(args, fragment, tmp_path, capsys):
     err = capsys.readouterr().err.strip()
     assert fragment in err and "\n" not in err
     assert not (tmp_path / "results.json").exists()
+
+
+def test_a_corrupt_checkpoint_is_one_line_and_exit_2(tmp_path, capsys):
+    bad = tmp_path / "bad.safetensors"
+    bad.write_bytes(b"garbage")
+    code = main(
+        ["drive", "--agent", "sparcad", "--checkpoint", str(bad), *SMOKE, "--out", str(tmp_path / "run")]
+    )
+    err = capsys.readouterr().err.strip()
+    assert code == 2 and "bad.safetensors" in err and "\n" not in err

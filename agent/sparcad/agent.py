@@ -1,0 +1,114 @@
+"""SparcAdAgent: the SpaRC-AD model (or its camera-only twin) behind the Agent protocol."""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from agent.base import Agent, RouteInfo
+from agent.sparcad.checkpoint import load_checkpoint
+from agent.sparcad.config import ModelConfig, small
+from agent.sparcad.inputs import ego_motion, observation_to_inputs
+from agent.sparcad.model import SparcAdModel
+from sensors.rig import Rig
+from sim.types import Observation, Plan
+
+logger = logging.getLogger(__name__)
+
+UNTRAINED_SEED = 0
+
+
+class SparcAdAgent:
+    """Drives with a SpaRC-AD checkpoint; with `checkpoint=None`, an untrained `small` model (seeded).
+
+    radar: None takes the checkpoint's setting; True or False must match it. device: a torch device, or
+    "auto" for CUDA when present and the CPU otherwise. The runner reads
+    `image_size` ((height, width) the cameras must render) and `radar_sweeps` (sweeps the radars must
+    accumulate; 0 when the model uses no radar), or calls `rig()` for the matching sensor rig.
+    """
+
+    privileged = False
+    uses_sensors = True
+
+    def __init__(self, checkpoint: str | Path | None, radar: bool | None = None, device: str = "cpu") -> None:
+        if device == "auto":
+            device = "cuda" if torch.cuda.is_available() else "cpu"
+        self.device = torch.device(device)
+        if checkpoint is None:
+            cfg = small(True if radar is None else radar)
+            with torch.random.fork_rng(devices=[]):
+                torch.manual_seed(UNTRAINED_SEED)
+                model = SparcAdModel(cfg)
+            logger.warning(
+                "SpaRC-AD agent without a checkpoint: untrained '%s' model, radar=%s", cfg.name, cfg.radar
+            )
+        else:
+            model, info = load_checkpoint(checkpoint, radar=radar)
+            logger.info(
+                "loaded %s: config '%s', radar=%s, %d steps",
+                checkpoint,
+                info.config.name,
+                info.config.radar,
+                info.provenance.steps,
+            )
+        self.model = model.to(self.device).eval()
+        self.model.image_encoder.fold_batchnorm()
+        self.config: ModelConfig = model.cfg
+        self.image_size: tuple[int, int] = self.config.image_size
+        self.radar: bool = self.config.radar
+        self.radar_sweeps: int = self.config.radar_sweeps if self.config.radar else 0
+        self._last: tuple[float, float, float] | None = None
+
+    def rig(self) -> Rig:
+        """The default (Bench2Drive) rig scaled to the model's image size, its radars accumulating
+        `radar_sweeps` sweeps; no radars at all for a camera-only model."""
+        base = Rig.default()
+        height, width = base.image_size
+        scale = self.image_size[0] / height
+        if round(width * scale) != self.image_size[1]:
+            raise ValueError(
+                f"image size {self.image_size} is not a scaling of the default rig's {height}x{width}"
+            )
+        rig = base.scaled(scale, name=f"sparcad-{self.config.name}")
+        if not self.radar:
+            return rig.model_copy(update={"radars": ()})
+        return rig.model_copy(
+            update={"radar_model": rig.radar_model.model_copy(update={"sweeps": self.radar_sweeps})}
+        )
+
+    def reset(self, route_info: RouteInfo) -> None:
+        self.model.reset_memory()
+        self._last = None
+
+    def act(self, obs: Observation) -> Plan:
+        speed, yaw_rate = float(obs.speed), float(obs.imu[2])
+        continues, dt, prev2cur = False, 0.0, np.eye(4)
+        if self._last is not None:
+            last_time, last_speed, last_yaw_rate = self._last
+            dt = float(obs.timestamp - last_time)
+            continues = 0.0 < dt <= self.config.max_time_gap
+            if continues:
+                prev2cur = ego_motion((speed + last_speed) / 2, (yaw_rate + last_yaw_rate) / 2, dt)
+        inputs = observation_to_inputs(obs, self.config, prev2cur, continues, dt).to(self.device)
+        with torch.inference_mode():
+            prediction = self.model.decode(self.model(inputs), inputs.command)[0]
+        self._last = (float(obs.timestamp), speed, yaw_rate)
+        return Plan(
+            waypoints=prediction.waypoints,
+            detections=prediction.detections,
+            map_polylines=prediction.map_polylines,
+            forecasts=prediction.forecasts,
+        )
+
+
+AGENT_RADAR = {"sparcad": True, "camera-only": False}
+
+
+def make_agent(name: str, checkpoint: str | None) -> Agent:
+    """The registered agents: `sparcad` (radar on) and `camera-only` (radar off), on CUDA when present."""
+    if name not in AGENT_RADAR:
+        raise ValueError(f"unknown SpaRC-AD agent {name!r}: allowed {sorted(AGENT_RADAR)}")
+    return SparcAdAgent(checkpoint, radar=AGENT_RADAR[name], device="auto")

@@ -1,0 +1,340 @@
+"""Decoder operations shared by the detection, map and motion heads.
+
+- `Attention`: multi-head attention (nn.MultiheadAttention's maths on `scaled_dot_product_attention`) that
+  accepts per-query key masks and additive biases; a query with no key to attend to outputs zeros.
+- `RangeAdaptiveRadarAttention`: SpaRC-AD's equation 1,
+  `softmax(q k^T / sqrt(d) - alpha * ||p_q - p_k|| / r_max) v` over the radar points within `r_max`,
+  with one learnable alpha per head. The distance is given by the caller: the 3D distance to the box
+  centre for detection queries, `polyline_distance` (equations 2-3) for map queries.
+- `DeformableAggregation`: Sparse4D's deformable feature aggregation: keypoints projected into every
+  camera and FPN level, sampled bilinearly as `grid_sample(align_corners=False)` does (`FeatureMaps`),
+  weighted by a softmax over camera x level x keypoint per channel group.
+- `InstanceAttention` (temporal and self attention), `FFN`.
+"""
+
+from __future__ import annotations
+
+import math
+from functools import cached_property
+
+import torch
+from torch import nn
+from torch.nn import functional as F
+
+NEAR_PLANE = 0.1
+
+
+class Attention(nn.Module):
+    """Multi-head attention with q/k/v/output projections.
+
+    mask: bool, True where a query may attend to a key, broadcastable to (B, heads, Q, K); bias: additive
+    logits broadcastable to the same shape. Rows whose mask is all False give zeros.
+    """
+
+    def __init__(self, dims: int, heads: int) -> None:
+        super().__init__()
+        self.heads = heads
+        self.q = nn.Linear(dims, dims)
+        self.k = nn.Linear(dims, dims)
+        self.v = nn.Linear(dims, dims)
+        self.out = nn.Linear(dims, dims)
+
+    def split(self, x: torch.Tensor) -> torch.Tensor:
+        b, n, c = x.shape
+        return x.view(b, n, self.heads, c // self.heads).transpose(1, 2)
+
+    def forward(
+        self,
+        query: torch.Tensor,
+        key: torch.Tensor,
+        value: torch.Tensor,
+        mask: torch.Tensor | None = None,
+        bias: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        q, k, v = self.split(self.q(query)), self.split(self.k(key)), self.split(self.v(value))
+        empty = None
+        if mask is not None:
+            empty = ~mask.any(dim=-1, keepdim=True)
+            mask = mask | empty
+            masked = torch.zeros(mask.shape, dtype=q.dtype, device=q.device).masked_fill(~mask, -math.inf)
+            bias = masked if bias is None else bias + masked
+        out = F.scaled_dot_product_attention(q, k, v, attn_mask=bias)
+        if empty is not None:
+            out = out.masked_fill(empty, 0.0)
+        b, _, n, _ = out.shape
+        return self.out(out.transpose(1, 2).reshape(b, n, -1))
+
+
+class InstanceAttention(nn.Module):
+    """Attention between instance sets with positional embeddings added to queries and keys; residual."""
+
+    def __init__(self, dims: int, heads: int) -> None:
+        super().__init__()
+        self.attn = Attention(dims, heads)
+
+    def forward(
+        self,
+        feat: torch.Tensor,
+        embed: torch.Tensor,
+        key: torch.Tensor,
+        key_embed: torch.Tensor,
+        key_mask: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        """feat/embed (B, N, C); key/key_embed (B, M, C); key_mask (B, M) True for valid keys."""
+        mask = None if key_mask is None else key_mask[:, None, None, :]
+        return feat + self.attn(feat + embed, key + key_embed, key, mask=mask)
+
+
+class FFN(nn.Module):
+    """Two-layer feed-forward network with a residual connection."""
+
+    def __init__(self, dims: int, ratio: int) -> None:
+        super().__init__()
+        self.net = nn.Sequential(
+            nn.Linear(dims, dims * ratio), nn.ReLU(inplace=True), nn.Linear(dims * ratio, dims)
+        )
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return x + self.net(x)
+
+
+def segment_attention(
+    q: torch.Tensor,
+    k: torch.Tensor,
+    v: torch.Tensor,
+    segment: torch.Tensor,
+    bias: torch.Tensor,
+    num_segments: int,
+) -> torch.Tensor:
+    """Softmax attention over sparse (query, key) pairs.
+
+    q (E, h, d), k (E, h, d), v (E, h, d) for each pair, segment (E,) the query each pair belongs to, bias
+    (E, h) added to the logits. Returns (num_segments, h, d); a query without pairs gets zeros.
+    """
+    logits = (q * k).sum(-1) / math.sqrt(q.shape[-1]) + bias
+    peak = logits.new_full((num_segments, logits.shape[1]), -math.inf)
+    peak = peak.scatter_reduce(0, segment[:, None].expand_as(logits), logits.detach(), "amax")
+    e = (logits - peak[segment]).exp()
+    total = e.new_zeros(num_segments, e.shape[1]).index_add(0, segment, e)
+    weights = e / total[segment]
+    return v.new_zeros(num_segments, *v.shape[1:]).index_add(0, segment, weights[..., None] * v)
+
+
+class RangeAdaptiveRadarAttention(nn.Module):
+    """Queries aggregate the radar points within `r_max`, penalised by distance (SpaRC-AD eq. 1).
+
+    `distance` (B, N, P) is ||p_q - p_k|| for boxes or the point-to-polyline distance for map elements.
+    Only the (query, point) pairs within r_max are computed, as a segment softmax per query and head.
+    Post-norm residual: LayerNorm(feat + W_o Attn(feat + embed, radar, radar)); a query with no radar point
+    in range gets no attention term.
+    """
+
+    def __init__(self, dims: int, heads: int, r_max: float) -> None:
+        super().__init__()
+        self.heads, self.r_max = heads, r_max
+        self.q = nn.Linear(dims, dims)
+        self.k = nn.Linear(dims, dims)
+        self.v = nn.Linear(dims, dims)
+        self.out = nn.Linear(dims, dims)
+        self.alpha = nn.Parameter(torch.logspace(0.0, math.log10(8.0), heads))
+        self.norm = nn.LayerNorm(dims)
+
+    def forward(
+        self,
+        feat: torch.Tensor,
+        embed: torch.Tensor,
+        radar_feat: torch.Tensor,
+        radar_mask: torch.Tensor,
+        distance: torch.Tensor,
+    ) -> torch.Tensor:
+        b, n, c = feat.shape
+        h = self.heads
+        bi, ni, pi = ((distance <= self.r_max) & radar_mask[:, None, :]).nonzero(as_tuple=True)
+        q = self.q(feat + embed).view(b, n, h, c // h)[bi, ni]
+        k = self.k(radar_feat).view(b, -1, h, c // h)[bi, pi]
+        v = self.v(radar_feat).view(b, -1, h, c // h)[bi, pi]
+        bias = -self.alpha[None] * (distance[bi, ni, pi] / self.r_max)[:, None]
+        segment = bi * n + ni
+        out = segment_attention(q, k, v, segment, bias, b * n).view(b, n, c)
+        has_points = torch.zeros(b * n, dtype=torch.bool, device=feat.device)
+        has_points[segment] = True
+        attended = torch.where(has_points.view(b, n, 1), self.out(out), torch.zeros_like(feat))
+        return self.norm(feat + attended)
+
+
+def polyline_distance(
+    points: torch.Tensor, polylines: torch.Tensor, max_distance: float = math.inf
+) -> torch.Tensor:
+    """Minimum distance from each point to each polyline's segments (SpaRC-AD eqs. 2-3).
+
+    points (B, P, 2); polylines (B, N, K, 2). Returns (B, N, P). For each segment p_i -> p_{i+1},
+    t = clamp((p_r - p_i).(p_{i+1} - p_i) / ||p_{i+1} - p_i||^2, 0, 1) and the distance is
+    ||p_r - (p_i + t (p_{i+1} - p_i))||; a zero-length segment is its end point. Pairs whose point lies
+    outside the polyline's bounding box grown by `max_distance` are farther than that and get infinity
+    without being computed.
+    """
+    lo = polylines.amin(dim=2)[:, :, None] - max_distance
+    hi = polylines.amax(dim=2)[:, :, None] + max_distance
+    near = ((points[:, None] >= lo) & (points[:, None] <= hi)).all(dim=-1)
+    bi, ni, pi = near.nonzero(as_tuple=True)
+    line, point = polylines[bi, ni], points[bi, pi]
+    ax, ay = line[:, :-1, 0], line[:, :-1, 1]
+    abx, aby = line[:, 1:, 0] - ax, line[:, 1:, 1] - ay
+    rx, ry = point[:, 0, None] - ax, point[:, 1, None] - ay
+    t = ((rx * abx + ry * aby) / (abx * abx + aby * aby).clamp_min(1e-12)).clamp(0.0, 1.0)
+    dx, dy = rx - t * abx, ry - t * aby
+    distance = points.new_full(near.shape, math.inf)
+    distance[bi, ni, pi] = (dx * dx + dy * dy).amin(dim=1).sqrt()
+    return distance
+
+
+def project_points(
+    points: torch.Tensor, projection: torch.Tensor, image_wh: tuple[int, int]
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Project ego-frame points into every camera.
+
+    points (B, ..., 3); projection (B, M, 4, 4) ego -> pixel (K @ ego2cam). Returns the grid_sample
+    coordinates (B, M, ..., 2) for `align_corners=False` (pixel centres at integer pixel coordinates, as the
+    rig's OpenCV cameras) and visibility (B, M, ...): in front of the camera and inside the image.
+    Invisible points get coordinates outside [-1, 1], so they sample zeros.
+    """
+    b = points.shape[0]
+    rest = points.shape[1:-1]
+    flat = points.reshape(b, -1, 3)
+    homo = torch.cat([flat, torch.ones_like(flat[..., :1])], dim=-1)
+    cam = torch.einsum("bmij,blj->bmli", projection, homo)
+    depth = cam[..., 2]
+    uv = cam[..., :2] / depth.clamp_min(NEAR_PLANE)[..., None]
+    wh = torch.tensor(image_wh, dtype=points.dtype, device=points.device)
+    grid = (uv + 0.5) / wh * 2.0 - 1.0
+    valid = (depth > NEAR_PLANE) & (grid.abs() <= 1.0).all(dim=-1)
+    grid = torch.where(valid[..., None], grid, torch.full_like(grid, -2.0))
+    m = projection.shape[1]
+    return grid.view(b, m, *rest, 2), valid.view(b, m, *rest)
+
+
+class FeatureMaps:
+    """FPN levels of every camera as one table of channels-last rows, split into channel groups, for
+    bilinear sampling by gathering.
+
+    A keypoint lands in one or two of the six cameras, so sampling only the visible (camera, point)
+    pairs, as weighted sums of rows (`embedding_bag` with per-sample weights: gather, weight and reduce in
+    one kernel), is what makes the aggregation cheap on a CPU. The bilinear weights are those of
+    `grid_sample(mode="bilinear", padding_mode="zeros", align_corners=False)`. `table` (built on first use)
+    splits the rows into the channel groups the deformable aggregation weights separately.
+    """
+
+    def __init__(self, maps: list[torch.Tensor], groups: int) -> None:
+        self.maps = maps
+        self.groups = groups
+        device = maps[0].device
+        self.heights = torch.tensor([m.shape[-2] for m in maps], device=device)
+        self.widths = torch.tensor([m.shape[-1] for m in maps], device=device)
+        cells = torch.tensor([m.shape[0] * m.shape[-2] * m.shape[-1] for m in maps], device=device)
+        self.offsets = torch.cumsum(cells, 0) - cells
+
+    @cached_property
+    def table(self) -> torch.Tensor:
+        """Every level's pixels as rows split into channel groups: (groups, rows, C / groups)."""
+        c = self.maps[0].shape[1]
+        rows = [
+            m.permute(0, 2, 3, 1).reshape(-1, self.groups, c // self.groups).transpose(0, 1)
+            for m in self.maps
+        ]
+        return torch.cat(rows, dim=1)
+
+    def corners(self, image: torch.Tensor, grid: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Table rows (V, L, 4) and bilinear weights (V, L, 4) on every level of grid_sample coordinates
+        grid (V, 2) in images image (V,); corners outside the image get weight 0."""
+        h, w = self.heights.to(grid.dtype), self.widths.to(grid.dtype)
+        x = (grid[:, 0, None] + 1) * (w / 2) - 0.5
+        y = (grid[:, 1, None] + 1) * (h / 2) - 0.5
+        x0, y0 = torch.floor(x), torch.floor(y)
+        xs = torch.stack([x0, x0 + 1, x0, x0 + 1], dim=-1)
+        ys = torch.stack([y0, y0, y0 + 1, y0 + 1], dim=-1)
+        weight = (1 - (x[..., None] - xs).abs()) * (1 - (y[..., None] - ys).abs())
+        inside = (xs >= 0) & (xs < w[:, None]) & (ys >= 0) & (ys < h[:, None])
+        weight = torch.where(inside, weight, torch.zeros_like(weight))
+        col = torch.minimum(xs.clamp_min(0).long(), self.widths[:, None] - 1)
+        row = torch.minimum(ys.clamp_min(0).long(), self.heights[:, None] - 1)
+        cell = image[:, None, None] * (self.heights * self.widths)[:, None] + row * self.widths[:, None] + col
+        return self.offsets[:, None] + cell, weight
+
+    def weighted_rows(
+        self, index: torch.Tensor, weights: torch.Tensor, offsets: torch.Tensor | None
+    ) -> torch.Tensor:
+        """Sums of table rows index (E,) or (V, R) weighted per group by weights (groups, E) or
+        (groups, V, R); bags start at `offsets` (1-D index) or are the rows (2-D index). Returns (bags, C)."""
+        return torch.cat(
+            [
+                F.embedding_bag(index, self.table[g], offsets, mode="sum", per_sample_weights=weights[g])
+                for g in range(self.groups)
+            ],
+            dim=1,
+        )
+
+    def sample(self, image: torch.Tensor, grid: torch.Tensor) -> torch.Tensor:
+        """Features (V, L, C) on every level at grid_sample coordinates grid (V, 2) in images image (V,)."""
+        index, weight = self.corners(image, grid)
+        v, lv = index.shape[:2]
+        out = self.weighted_rows(
+            index.view(v * lv, 4), weight.view(1, v * lv, 4).expand(self.groups, -1, -1), None
+        )
+        return out.view(v, lv, -1)
+
+
+class DeformableAggregation(nn.Module):
+    """Sparse4D deformable aggregation of multi-camera, multi-level features at instance keypoints; residual.
+
+    Keypoints a camera does not see contribute nothing (grid_sample's zero padding); their softmax weight
+    is kept, as in Sparse4D.
+    """
+
+    def __init__(self, dims: int, groups: int, num_cams: int, num_levels: int, num_points: int) -> None:
+        super().__init__()
+        self.groups, self.num_cams = groups, num_cams
+        self.num_levels, self.num_points = num_levels, num_points
+        self.weights = nn.Linear(dims, groups * num_cams * num_levels * num_points)
+        self.out = nn.Linear(dims, dims)
+
+    def forward(
+        self,
+        feat: torch.Tensor,
+        embed: torch.Tensor,
+        keypoints: torch.Tensor,
+        features: FeatureMaps,
+        projection: torch.Tensor,
+        image_wh: tuple[int, int],
+    ) -> torch.Tensor:
+        """feat/embed (B, N, C); keypoints (B, N, K, 3) in the ego frame; features in `groups` groups."""
+        assert features.groups == self.groups
+        b, n, k, _ = keypoints.shape
+        m, lv, g = self.num_cams, self.num_levels, self.groups
+        c = feat.shape[-1]
+        # Softmax over camera x keypoint x level for each group; levels innermost, so that the weights of
+        # one visible (camera, keypoint) pair are contiguous.
+        weights = self.weights(feat + embed).view(b, n, g, m * k * lv).softmax(dim=-1).view(b, n, g, m, k, lv)
+        grid, visible = project_points(keypoints, projection, image_wh)
+        # Ordered by instance, so that each instance's samples form one bag.
+        bi, ni, mi, ki = visible.permute(0, 2, 1, 3).nonzero(as_tuple=True)
+        points, image = grid[bi, mi, ni, ki], bi * m + mi
+        index, bilinear = features.corners(image, points)
+        # (G, V, L, 4), group-major: one contiguous weight vector per group.
+        sample_weights = weights[bi, ni, :, mi, ki].transpose(0, 1).contiguous()[..., None] * bilinear
+        sample_weights = sample_weights.view(g, -1)
+        per_instance = torch.bincount(bi * n + ni, minlength=b * n) * (lv * 4)
+        offsets = torch.cumsum(per_instance, 0) - per_instance
+        out = features.weighted_rows(index.flatten(), sample_weights, offsets)
+        return feat + self.out(out.view(b, n, c))
+
+
+def linear_relu_ln(dims: int, in_loops: int, out_loops: int, in_dims: int | None = None) -> list[nn.Module]:
+    """Sparse4D's MLP building block: out_loops x (in_loops x (Linear, ReLU), LayerNorm)."""
+    layers: list[nn.Module] = []
+    width = in_dims or dims
+    for _ in range(out_loops):
+        for _ in range(in_loops):
+            layers += [nn.Linear(width, dims), nn.ReLU(inplace=True)]
+            width = dims
+        layers.append(nn.LayerNorm(dims))
+    return layers

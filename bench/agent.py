@@ -1,0 +1,154 @@
+"""Benchmark: latency of one SparcAdAgent step, `small` and `paper`, radar on and off, on this CPU.
+
+A step is `agent.act(observation)`: tensors from the Observation, the model, the decoding into a Plan.
+The observations are synthetic but of the real shapes (six cameras at the config's resolution, radar
+points as a rig of five radars returns them over the config's sweeps) and consecutive in time, so the
+temporal queues are in use. Camera-only and radar steps alternate, so on a shared machine both meet the
+same load; the table gives the median and the fastest step. FLOPs are counted with torch's
+FlopCounterMode (convolutions, matrix products, attention; not the gathers and element-wise work), and
+the achieved rate is set against a large float32 matrix product timed in the same run, the machine's
+practical peak.
+
+    python bench/agent.py [--threads 2] [--steps 20] [--configs small,paper]
+
+Goal (issue 4): `small` at most 100 ms per step with radar, radar adding at most 25 % to camera-only.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import statistics
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch.utils.flop_counter import FlopCounterMode
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from agent.base import RouteInfo  # noqa: E402
+from agent.sparcad.agent import SparcAdAgent  # noqa: E402
+from agent.sparcad.checkpoint import Provenance, save_checkpoint  # noqa: E402
+from agent.sparcad.config import ModelConfig, get_config  # noqa: E402
+from agent.sparcad.inputs import observation_to_inputs  # noqa: E402
+from agent.sparcad.model import SparcAdModel  # noqa: E402
+from sensors.radar import RADAR_FIELDS  # noqa: E402
+from sensors.rig import Rig  # noqa: E402
+from sim.types import Command, Observation  # noqa: E402
+
+logger = logging.getLogger("bench.agent")
+POINTS_PER_SWEEP = 70  # five radars together, as the smoke routes give (about 200 over 3 sweeps)
+
+
+def matmul_peak(n: int = 2048, repeats: int = 10) -> float:
+    """GFLOP/s of an n x n float32 matrix product (best of `repeats`)."""
+    a, b = torch.randn(n, n), torch.randn(n, n)
+    for _ in range(3):
+        a @ b
+    best = float("inf")
+    for _ in range(repeats):
+        start = time.perf_counter()
+        a @ b
+        best = min(best, time.perf_counter() - start)
+    return 2 * n**3 / best / 1e9
+
+
+def observation(cfg: ModelConfig, rig: Rig, step: int, rng: np.random.Generator) -> Observation:
+    height, width = cfg.image_size
+    points = np.zeros((POINTS_PER_SWEEP * cfg.radar_sweeps, len(RADAR_FIELDS)))
+    fields = {name: i for i, name in enumerate(RADAR_FIELDS)}
+    radius, angle = rng.uniform(2, 80, len(points)), rng.uniform(-np.pi, np.pi, len(points))
+    points[:, fields["x"]], points[:, fields["y"]] = radius * np.cos(angle), radius * np.sin(angle)
+    points[:, fields["z"]] = 0.5
+    points[:, fields["rcs"]] = rng.normal(5, 5, len(points))
+    points[:, fields["vx_comp"]] = rng.normal(0, 3, len(points))
+    points[:, fields["time_offset"]] = rng.integers(0, cfg.radar_sweeps, len(points)) / 13.0
+    return Observation(
+        timestamp=0.1 * step,
+        speed=8.0,
+        imu=np.array([0.0, 0.0, 0.01]),
+        command=Command.LANE_FOLLOW,
+        target_point=np.array([12.0, 0.0]),
+        images=rng.integers(0, 256, (6, height, width, 3), dtype=np.uint8),
+        cam_intrinsics=rig.intrinsics,
+        cam2ego=rig.cam2ego,
+        radar_points=points,
+        radar_fields=RADAR_FIELDS,
+    )
+
+
+def agent_for(cfg: ModelConfig, folder: Path) -> SparcAdAgent:
+    """An agent loading an untrained checkpoint of `cfg` (the agent's own loading path)."""
+    torch.manual_seed(0)
+    path = folder / f"{cfg.name}-{cfg.radar}.safetensors"
+    save_checkpoint(SparcAdModel(cfg), path, Provenance("none", "bench/agent.py", 0, 0, 0.0))
+    return SparcAdAgent(path, radar=cfg.radar)
+
+
+def bench(name: str, steps: int, folder: Path) -> dict[bool, dict[str, float]]:
+    """Camera-only and radar steps interleaved, so both meet the same load on a shared machine."""
+    agents, observations, times = {}, {}, {False: [], True: []}
+    flops = {}
+    for radar in (False, True):
+        cfg = get_config(name, radar)
+        agent = agents[radar] = agent_for(cfg, folder)
+        rng = np.random.default_rng(0)
+        observations[radar] = [observation(cfg, agent.rig(), i, rng) for i in range(steps + 2)]
+        inputs = observation_to_inputs(observations[radar][0], cfg, np.eye(4), False, 0.0)
+        with FlopCounterMode(display=False) as counter:  # its module hooks need autograd on
+            agent.model.decode(agent.model(inputs), inputs.command)
+        flops[radar] = counter.get_total_flops() / 1e9
+        agent.reset(RouteInfo("bench", np.zeros((2, 2)), 0))
+    for step in range(steps + 2):
+        for radar in (False, True):
+            start = time.perf_counter()
+            agents[radar].act(observations[radar][step])
+            if step >= 2:  # two warm-up steps fill the temporal queues
+                times[radar].append(time.perf_counter() - start)
+    results = {}
+    for radar in (False, True):
+        median = statistics.median(times[radar])
+        results[radar] = {
+            "median_ms": median * 1e3,
+            "min_ms": min(times[radar]) * 1e3,
+            "gflop": flops[radar],
+            "gflops": flops[radar] / median,
+        }
+    return results
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--steps", type=int, default=20, help="timed steps of `small` (paper runs a quarter)")
+    parser.add_argument("--configs", default="small,paper")
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(message)s", stream=sys.stdout)
+    logging.getLogger("agent").setLevel(logging.ERROR)
+    torch.set_num_threads(args.threads)
+    peak = matmul_peak()
+    logger.info(
+        "torch %s, %d threads; 2048^2 matmul peak %.1f GFLOP/s", torch.__version__, args.threads, peak
+    )
+    logger.info("| config | radar | median ms | min ms | GFLOP/step | GFLOP/s (median) | of peak |")
+    logger.info("|---|---|---|---|---|---|---|")
+    for name in args.configs.split(","):
+        with tempfile.TemporaryDirectory() as folder:
+            results = bench(name, args.steps if name == "small" else max(3, args.steps // 4), Path(folder))
+        for radar, r in results.items():
+            logger.info(
+                "| %s | %s | %.1f | %.1f | %.2f | %.1f | %.0f %% |",
+                name, "on" if radar else "off", r["median_ms"], r["min_ms"], r["gflop"], r["gflops"],
+                100 * r["gflops"] / peak,
+            )  # fmt: skip
+        extra = results[True]["median_ms"] / results[False]["median_ms"] - 1
+        logger.info("%s: radar adds %.0f %% to the camera-only step (medians)", name, 100 * extra)
+    logger.info("peak re-measured at the end: %.1f GFLOP/s", matmul_peak())
+
+
+if __name__ == "__main__":
+    main()

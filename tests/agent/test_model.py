@@ -1,0 +1,271 @@
+"""Shapes of every part, radar off, gradients, temporal state and overfitting a fixed batch."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+import torch
+from sparcad_helpers import synthetic_inputs, synthetic_observation, synthetic_targets, tiny_config
+
+from agent.sparcad.backbone import FPN, DepthHead, ResNet
+from agent.sparcad.config import paper
+from agent.sparcad.det_head import decode_boxes, encode_boxes, warp_boxes
+from agent.sparcad.fusion import FrustumFusion
+from agent.sparcad.inputs import COMMAND_INDEX, ego_motion, observation_to_inputs
+from agent.sparcad.losses import compute_losses
+from agent.sparcad.map_head import warp_polylines
+from agent.sparcad.model import SparcAdModel
+from agent.sparcad.motion import MotionOutput, rescore_plans
+from agent.sparcad.radar_encoder import RadarEncoder
+from sim.types import Command
+
+
+@pytest.mark.parametrize(("depth", "channels"), [(18, (8, 16, 32, 64)), (50, (32, 64, 128, 256))])
+def test_resnet_and_fpn_levels(depth, channels):
+    backbone = ResNet(depth, 8)
+    feats = backbone(torch.randn(2, 3, 64, 96))
+    assert [f.shape[1] for f in feats] == list(channels)
+    assert [f.shape[-2:] for f in feats] == [(16, 24), (8, 12), (4, 6), (2, 3)]  # strides 4, 8, 16, 32
+    for separable in (False, True):
+        levels = FPN(backbone.out_channels, 16, separable)(feats)
+        assert [tuple(f.shape) for f in levels] == [(2, 16, 64 // s, 96 // s) for s in (4, 8, 16, 32)]
+    depth_maps = DepthHead(16, 3)(levels, torch.tensor([100.0, 200.0]))
+    assert [tuple(d.shape) for d in depth_maps] == [(2, 16, 24), (2, 8, 12), (2, 4, 6)]
+    assert all((d > 0).all() for d in depth_maps)
+
+
+def test_radar_encoder_and_fusion_shapes(cfg):
+    inputs = synthetic_inputs(cfg, batch=2)
+    mask = inputs.radar_mask.clone()
+    mask[1, -10:] = False
+    enc = RadarEncoder(32, 4, 2, 16, 0.5, ("z", "hilbert"), 2)
+    feat = enc(inputs.radar, mask)
+    assert feat.shape == (*inputs.radar.shape[:2], 32)
+    assert torch.all(feat[1, -10:] == 0)
+    maps = [torch.randn(12, 32, -(-64 // s), -(-176 // s)) for s in (4, 8, 16, 32)]
+    fusion = FrustumFusion(32, 4, 6, 4, 2)
+    fused, enriched = fusion(feat, inputs.radar[..., :3], mask, maps, inputs.projection, inputs.image_wh)
+    assert fused.shape == feat.shape
+    assert [e.shape for e in enriched] == [m.shape for m in maps]
+    assert any((e != m).any() for e, m in zip(enriched, maps, strict=True))  # radar reached the images
+
+
+def test_padding_points_do_not_change_the_result(cfg):
+    inputs = synthetic_inputs(cfg)
+    enc = RadarEncoder(32, 4, 2, 16, 0.5, ("z", "hilbert"), 2).eval()
+    padded = torch.cat([inputs.radar, torch.randn(1, 7, 7) * 30], dim=1)
+    mask = torch.cat([inputs.radar_mask, torch.zeros(1, 7, dtype=torch.bool)], dim=1)
+    with torch.no_grad():
+        torch.testing.assert_close(
+            enc(padded, mask)[:, : inputs.radar.shape[1]], enc(inputs.radar, inputs.radar_mask)
+        )
+
+
+@pytest.mark.parametrize("radar", [True, False])
+def test_model_output_shapes(radar):
+    cfg = tiny_config(radar)
+    torch.manual_seed(0)
+    model = SparcAdModel(cfg)
+    inputs = synthetic_inputs(cfg, batch=2)
+    out = model(inputs, with_depth=True)
+    n, m, layers = cfg.num_det_anchors, cfg.num_map_anchors, cfg.decoder_layers
+    assert len(out.det.anchors) == len(out.det.logits) == layers
+    assert all(a.shape == (2, n, 11) for a in out.det.anchors)
+    assert all(c.shape == (2, n, cfg.num_classes) for c in out.det.logits)
+    assert all(a.shape == (2, m, cfg.map_points * 2) for a in out.map.anchors)
+    assert all(c.shape == (2, m, cfg.num_map_classes) for c in out.map.logits)
+    k = cfg.motion_agents
+    assert out.motion.motion_cls.shape == (2, k, cfg.forecast_modes)
+    assert out.motion.motion_reg.shape == (2, k, cfg.forecast_modes, cfg.forecast_steps, 2)
+    assert out.motion.plan_cls.shape == (2, 3, cfg.plan_modes)
+    assert out.motion.plan_reg.shape == (2, 3, cfg.plan_modes, cfg.plan_steps, 2)
+    assert [d.shape for d in out.depth] == [(12, 64 // s, 176 // s) for s in (4, 8, 16)]
+    predictions = model.decode(out, inputs.command)
+    assert len(predictions) == 2
+    for p in predictions:
+        assert p.waypoints.shape == (6, 2) and np.isfinite(p.waypoints).all()
+        assert p.forecasts.shape[1:] == (cfg.forecast_modes, cfg.forecast_steps, 2)
+        assert p.map_polylines["points"].shape[1:] == (cfg.map_points, 2)
+
+
+def test_paper_config_builds_the_published_sizes():
+    cfg = paper()
+    model = SparcAdModel(cfg)
+    assert model.det_head.bank.anchor.shape == (900, 11)
+    assert model.map_head.bank.anchor.shape == (100, 40)
+    assert model.image_encoder.backbone.out_channels == (256, 512, 1024, 2048)
+    assert len(model.det_head.layers) == 6 and cfg.radar_sweeps == 6 and cfg.embed_dims == 256
+
+
+class Poison:
+    """Raises on any use: stands for a radar tensor that must not be touched."""
+
+    def __getattr__(self, name):
+        raise AssertionError(f"radar input touched ({name})")
+
+    def __getitem__(self, key):
+        raise AssertionError("radar input touched (indexing)")
+
+
+def test_radar_off_never_touches_radar():
+    cfg = tiny_config(False)
+    model = SparcAdModel(cfg)
+    assert not [name for name, _ in model.named_parameters() if "radar" in name or "fusion" in name]
+    assert all("radar" not in ops for layer in (cfg.layer_ops("det"), cfg.layer_ops("map")) for ops in layer)
+    inputs = dataclasses.replace(synthetic_inputs(cfg), radar=Poison(), radar_mask=Poison())
+    model.decode(model(inputs), inputs.command)
+    obs = dataclasses.replace(synthetic_observation(cfg), radar_points=Poison(), radar_fields=Poison())
+    assert observation_to_inputs(obs, cfg, np.eye(4), False, 0.0).radar is None
+
+
+def test_radar_changes_the_plan():
+    cfg = tiny_config(True)
+    torch.manual_seed(0)
+    model = SparcAdModel(cfg).eval()
+    inputs = synthetic_inputs(cfg)
+    moved = dataclasses.replace(inputs, radar=inputs.radar + torch.tensor([1.0, 0, 0, 0, 0, 0, 0]))
+    with torch.no_grad():
+        a, b = model(inputs), model(moved)
+    assert not torch.allclose(a.motion.plan_reg, b.motion.plan_reg)
+
+
+def _with_clutter(inputs, count=400):
+    """Radar points everywhere too, so every query has points in range whatever the weights do."""
+    g = torch.Generator().manual_seed(0)
+    clutter = torch.zeros(1, count, 7)
+    clutter[..., :2] = torch.rand(1, count, 2, generator=g) * 100 - 50
+    radar = torch.cat([inputs.radar, clutter], dim=1)
+    return dataclasses.replace(inputs, radar=radar, radar_mask=torch.ones(radar.shape[:2], dtype=torch.bool))
+
+
+def _two_frames(model, cfg):
+    """Run a first frame (filling the temporal queues), return the second frame's outputs and inputs."""
+    model(_with_clutter(synthetic_inputs(cfg, seed=0)))
+    second = dataclasses.replace(
+        _with_clutter(synthetic_inputs(cfg, seed=1)),
+        continues=torch.tensor([True]),
+        prev2cur=torch.from_numpy(ego_motion(5.0, 0.1, 0.1)).float()[None],
+        dt=torch.tensor([0.1]),
+    )
+    return model(second, with_depth=True), second
+
+
+def test_gradients_reach_every_parameter():
+    cfg = tiny_config(True)
+    torch.manual_seed(0)
+    model = SparcAdModel(cfg).train()
+    out, inputs = _two_frames(model, cfg)
+    compute_losses(out, inputs.command, synthetic_targets(cfg, seed=1), cfg)["total"].backward()
+    missing = [n for n, p in model.named_parameters() if p.grad is None or not p.grad.abs().sum() > 0]
+    assert not missing
+
+
+def test_temporal_state_changes_outputs_and_resets():
+    cfg = tiny_config(True)
+    torch.manual_seed(0)
+    model = SparcAdModel(cfg).eval()
+    with torch.no_grad():
+        with_memory, inputs = _two_frames(model, cfg)
+        model.reset_memory()
+        fresh = model(inputs)
+        again = model(dataclasses.replace(inputs, continues=torch.tensor([False])))
+    assert not torch.allclose(with_memory.det.anchors[-1], fresh.det.anchors[-1])
+    torch.testing.assert_close(fresh.det.anchors[-1], again.det.anchors[-1])
+    assert len(model.det_head.bank.queue.frames) == 1  # history dropped, this frame kept
+
+
+def test_queue_keeps_three_frames():
+    cfg = tiny_config(True)
+    model = SparcAdModel(cfg).eval()
+    inputs = dataclasses.replace(
+        synthetic_inputs(cfg), continues=torch.tensor([True]), dt=torch.tensor([0.1])
+    )
+    with torch.no_grad():
+        for _ in range(5):
+            model(inputs)
+    assert len(model.det_head.bank.queue.frames) == cfg.queue_length
+    assert len(model.motion_head.queue.frames) == cfg.queue_length
+
+
+def test_box_warp_follows_ego_motion_and_velocity():
+    box = torch.tensor(
+        encode_boxes(
+            np.array([[10.0, 2.0, 0.7]]), np.array([[4.6, 1.9, 1.5]]), np.array([0.3]), np.array([[2.0, 0.0]])
+        )
+    ).float()[None]
+    prev2cur = torch.from_numpy(ego_motion(10.0, 0.0, 0.5)).float()[None]  # ego drove 5 m straight
+    warped = decode_boxes(warp_boxes(box, prev2cur, torch.tensor([0.5])))
+    torch.testing.assert_close(warped["xyz"][0, 0], torch.tensor([10.0 + 1.0 - 5.0, 2.0, 0.7]))
+    turn = torch.from_numpy(ego_motion(0.0, 1.0, 0.5)).float()[None]  # ego turned 0.5 rad in place
+    warped = decode_boxes(warp_boxes(box, turn, torch.tensor([0.0])))
+    torch.testing.assert_close(warped["yaw"][0, 0], torch.tensor(0.3 - 0.5))
+    line = torch.tensor([[[0.0, 0.0, 10.0, 0.0]]])
+    torch.testing.assert_close(
+        warp_polylines(line, prev2cur, torch.tensor([0.5])), torch.tensor([[[-5.0, 0, 5, 0]]])
+    )
+
+
+def test_commands_map_onto_three():
+    assert COMMAND_INDEX[Command.LEFT] == COMMAND_INDEX[Command.CHANGE_LANE_LEFT] == 1
+    assert COMMAND_INDEX[Command.RIGHT] == COMMAND_INDEX[Command.CHANGE_LANE_RIGHT] == 0
+    assert COMMAND_INDEX[Command.STRAIGHT] == COMMAND_INDEX[Command.LANE_FOLLOW] == 2
+
+
+def test_small_model_overfits_a_fixed_batch():
+    cfg = tiny_config(True)
+    torch.manual_seed(0)
+    model = SparcAdModel(cfg).train()
+    inputs, targets = synthetic_inputs(cfg), synthetic_targets(cfg)
+    optimiser = torch.optim.AdamW(model.parameters(), lr=3e-3, foreach=True)
+    first = None
+    for _ in range(100):
+        model.reset_memory()
+        loss = compute_losses(model(inputs), inputs.command, targets, cfg)["total"]
+        optimiser.zero_grad()
+        loss.backward()
+        optimiser.step()
+        first = first or loss.item()
+        if loss.item() < first / 10:
+            break
+    assert loss.item() < first / 10
+
+
+def test_folding_batchnorm_keeps_the_outputs():
+    torch.manual_seed(0)
+    model = SparcAdModel(tiny_config(False)).train()
+    images = torch.randn(6, 3, 64, 176)
+    model.image_encoder(images)  # move the running statistics away from their initial values
+    model.eval()
+    with torch.no_grad():
+        before = model.image_encoder(images)
+        model.image_encoder.fold_batchnorm()
+        after = model.image_encoder(images)
+    assert not any(isinstance(m, torch.nn.BatchNorm2d) for m in model.modules())
+    for a, b in zip(before, after, strict=True):
+        torch.testing.assert_close(a, b, atol=1e-4, rtol=1e-4)
+
+
+def test_rescoring_demotes_plans_that_hit_a_confident_agent():
+    t = torch.arange(1, 7, dtype=torch.float32) * 0.5
+    straight = torch.stack([t * 8.0, torch.zeros(6)], dim=-1)  # drives through the parked car at x = 16
+    aside = torch.stack([t * 8.0, t * 4.0], dim=-1)  # swerves left well clear of it
+    plan_reg = torch.stack([straight, aside])[None, None].expand(1, 3, 2, 6, 2)
+    plan_cls = torch.tensor([3.0, 0.0]).expand(1, 3, 2)
+    car = torch.tensor(
+        encode_boxes(
+            np.array([[16.0, 0.0, 0.75]]), np.array([[4.6, 1.9, 1.5]]), np.zeros(1), np.zeros((1, 2))
+        )
+    ).float()[None]
+    motion = MotionOutput(
+        agent_index=torch.zeros(1, 1, dtype=torch.long),
+        motion_cls=torch.zeros(1, 1, 6),
+        motion_reg=torch.zeros(1, 1, 6, 12, 2),  # the car stays where it is
+        plan_cls=plan_cls,
+        plan_reg=plan_reg,
+    )
+    scores = rescore_plans(motion, car, torch.tensor([[0.9]]), 0.3)
+    assert (scores[0, :, 1] > scores[0, :, 0]).all()
+    unsure = rescore_plans(motion, car, torch.tensor([[0.1]]), 0.3)
+    assert (unsure[0, :, 0] > unsure[0, :, 1]).all()
