@@ -95,7 +95,13 @@ def cmd_drive(args: argparse.Namespace) -> int:
     seed = suite.seed if args.seed is None else args.seed
     jobs = [
         RouteJob(
-            index=i, spec=spec, suite_seed=seed, repetition=0, run_dir=Path(args.out), agent_factory=factory
+            index=i,
+            spec=spec,
+            suite_seed=seed,
+            repetition=0,
+            run_dir=Path(args.out),
+            agent_factory=factory,
+            record_dir=None if args.record is None else Path(args.record),
         )
         for i, spec in enumerate(specs)
     ]
@@ -123,10 +129,42 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     make_agent(agent, checkpoint)  # fail fast on a bad agent or checkpoint
     executor = _executor(args)
     result = run_sweep(
-        spec, Path(args.out), executor, agent, checkpoint, progress=_progress, table_format=args.table
+        spec,
+        Path(args.out),
+        executor,
+        agent,
+        checkpoint,
+        progress=_progress,
+        table_format=args.table,
+        record_dir=None if args.record is None else Path(args.record),
     )
     print(result.text.split("\n## Along each axis")[0].rstrip())
     print(f"\nwrote {Path(args.out) / 'summary.md'}, {result.table} and {len(result.heatmaps)} heat map(s)")
+    return 0
+
+
+def cmd_report(args: argparse.Namespace) -> int:
+    from eval.report import ReportError, write_report
+
+    try:
+        out = write_report([Path(d) for d in args.run_dirs], Path(args.out))
+    except ReportError as error:
+        raise UsageError(str(error)) from error
+    print(f"wrote {out}")
+    return 0
+
+
+def cmd_replay(args: argparse.Namespace) -> int:
+    from eval.replay import write_replay
+    from eval.report import ReportError
+
+    if args.step < 1:
+        raise UsageError("--step must be at least 1")
+    try:
+        frames = write_replay(Path(args.run_dir), args.route_id, Path(args.out), args.step)
+    except ReportError as error:
+        raise UsageError(str(error)) from error
+    print(f"wrote {args.out} ({frames} frames)")
     return 0
 
 
@@ -181,6 +219,7 @@ def build_parser() -> argparse.ArgumentParser:
     _executor_options(drive, 1, "routes at a time, one worker process or Ray task each (default 1)")
     drive.add_argument("--routes", default=None, help="comma-separated route ids to run")
     drive.add_argument("--fail-under-ds", type=float, default=None, help="exit 3 when DS is below")
+    drive.add_argument("--record", default=None, help="write a rerun recording (.rrd) per route here")
     drive.add_argument("--fail-under-sr", type=float, default=None, help="exit 3 when SR (%%) is below")
     drive.set_defaults(func=cmd_drive)
     sweep = sub.add_parser("sweep", help="drive every point of a scenario sweep; find where the agent fails")
@@ -191,6 +230,7 @@ def build_parser() -> argparse.ArgumentParser:
     _executor_options(sweep, None, "routes at a time (default: the cores, or the Ray cluster's CPUs)")
     sweep.add_argument("--agent", default=None, help="instead of the sweep file's agent")
     sweep.add_argument("--checkpoint", default=None, help="instead of the sweep file's checkpoint")
+    sweep.add_argument("--record", default=None, help="write a rerun recording (.rrd) per route here")
     sweep.add_argument("--table", choices=TABLE_FORMATS, default=None, help="records table (default parquet)")
     sweep.set_defaults(func=cmd_sweep)
 
@@ -204,6 +244,18 @@ def build_parser() -> argparse.ArgumentParser:
     collect.add_argument("--workers", type=int, default=1, help="worker processes")
     collect.add_argument("--no-perturb", action="store_true", help="no control perturbations")
     collect.set_defaults(func=cmd_collect)
+
+    report = sub.add_parser("report", help="an HTML page comparing run directories side by side")
+    report.add_argument("run_dirs", nargs="+", help="run directories (from drive or sweep)")
+    report.add_argument("--out", required=True, help="the HTML file to write")
+    report.set_defaults(func=cmd_report)
+
+    replay = sub.add_parser("replay", help="a bird's-eye GIF of one route of a run")
+    replay.add_argument("run_dir", help="a run directory")
+    replay.add_argument("route_id", help="the route id (smoke_cut_in or RouteScenario_smoke_cut_in_rep0)")
+    replay.add_argument("--out", required=True, help="the GIF file to write")
+    replay.add_argument("--step", type=int, default=2, help="simulation ticks per frame (default 2: 10 Hz)")
+    replay.set_defaults(func=cmd_replay)
     return parser
 
 

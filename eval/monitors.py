@@ -896,7 +896,8 @@ class RouteMonitor:
         """The ego log keyed by tick ("0", "1", ...), Bench2Drive's metric_info.json content."""
         return self._log
 
-    def _infractions(self) -> dict[str, list[str]]:
+    def infractions(self) -> dict[str, list[str]]:
+        """The infraction messages so far, by record key."""
         infractions = empty_infractions()
         for key, messages in self.collisions.events.items():
             infractions[key] = list(messages)
@@ -914,7 +915,7 @@ class RouteMonitor:
 
     def running_score(self) -> float:
         """The route's score_composed if it ended now (0..100), for rewards and live displays."""
-        scores = route_scores(self.completion.value, self._infractions(), self.outside_lanes.percentage)
+        scores = route_scores(self.completion.value, self.infractions(), self.outside_lanes.percentage)
         return float(scores["score_composed"])
 
     def finish(self, duration_system: float, crash_reason: str | None = None) -> dict[str, Any]:
@@ -926,7 +927,7 @@ class RouteMonitor:
             raise ValueError(f"crash_reason {crash_reason!r} is not one of {sorted(CRASH_REASONS)}")
         self._finished = True
         self.min_speed.terminate()
-        infractions = self._infractions()
+        infractions = self.infractions()
         # The status reason: the crash, overridden by a timeout, then by a deviation or a block.
         failure = crash_reason
         if failure is None and self._end is RouteEnd.TICK_RUNTIME:

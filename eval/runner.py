@@ -32,6 +32,7 @@ from sim.types import Observation, Plan, WorldState
 
 if TYPE_CHECKING:
     from eval.executors import Executor
+    from eval.recording import RouteRecorder
 
 logger = logging.getLogger(__name__)
 
@@ -42,7 +43,8 @@ class RouteJob:
 
     agent_factory: a picklable callable returning a fresh Agent (e.g. functools.partial of
     `agent.registry.make_agent`); wall_budget: seconds of wall clock before the route is stopped
-    as `Failed - Simulation crashed`.
+    as `Failed - Simulation crashed`; record_dir: where to write the route's rerun recording
+    (`eval.recording`), None for none.
     """
 
     index: int
@@ -163,8 +165,12 @@ def _drive(job: RouteJob) -> RouteOutcome:
     crash: str | None = None
     error: str | None = None
 
+    recorder: RouteRecorder | None = None
+
     def on_tick(world: WorldState) -> bool:
         monitor.update(world)
+        if recorder is not None:
+            recorder.log_tick(world, monitor)
         return monitor.done
 
     loop = ClosedLoop(scene, on_tick)
@@ -184,14 +190,19 @@ def _drive(job: RouteJob) -> RouteOutcome:
             observer = ObservationBuilder(agent, scene, sensor_seed)
         except Exception:  # noqa: BLE001 - any agent failure is the agent's
             crash, error = "Agent crashed", traceback.format_exc(limit=8)
+        if crash is None and job.record_dir is not None:
+            recorder = _recorder(job, job.record_dir, scene, meta.route_id, observer)
         while crash is None and not loop.done:
             try:
-                plan = agent.act(observer.observe(world))
+                obs = observer.observe(world)
+                plan = agent.act(obs)
                 if not _plan_is_finite(plan):
                     raise ValueError("the agent returned NaN or infinite values")
             except Exception:  # noqa: BLE001
                 crash, error = "Agent crashed", traceback.format_exc(limit=8)
                 break
+            if recorder is not None:
+                recorder.log_step(world, obs, plan)
             world = loop.advance(plan)
             if time.perf_counter() - start > job.wall_budget:
                 crash, error = "Simulation crashed", f"wall-clock budget of {job.wall_budget:g} s exceeded"
@@ -199,6 +210,8 @@ def _drive(job: RouteJob) -> RouteOutcome:
         crash, error = "Simulation crashed", traceback.format_exc(limit=8)
     finally:
         loop.close()
+        if recorder is not None:
+            recorder.close()
     wall = time.perf_counter() - start
     record = monitor.finish(duration_system=round(wall, 3), crash_reason=crash)
     if error is not None:
@@ -207,6 +220,29 @@ def _drive(job: RouteJob) -> RouteOutcome:
     return RouteOutcome(
         meta.route_id, record, monitor.metric_info, meta.save_name, error, wall, monitor.ticks
     )
+
+
+def _recorder(
+    job: RouteJob, record_dir: Path, scene: Scene, route_id: str, observer: ObservationBuilder
+) -> RouteRecorder | None:
+    """The route's recorder, None (with a warning) where it cannot be opened; for agents without
+    sensors it renders the small rig at the agent rate, from its own random stream so that the drive
+    stays the same."""
+    from eval.recording import RouteRecorder, rrd_path
+    from sensors.observation import SensorSuite
+    from sensors.rig import Rig
+
+    path = rrd_path(record_dir, route_id)
+    seed = route_seed(job.suite_seed, job.spec.route_id, job.repetition).spawn(3)[2]
+    try:
+        if observer.suite is not None:
+            names = [cam.name for cam in observer.suite.rig.cameras]
+            return RouteRecorder(path, scene, route_id, None, seed, names)
+        suite = SensorSuite(Rig.small(), int(seed.generate_state(1)[0]))
+        return RouteRecorder(path, scene, route_id, suite, seed)
+    except Exception as failure:  # noqa: BLE001 - a recording must not change the drive
+        logger.warning("route %s: no recording: %s", route_id, failure)
+        return None
 
 
 def run_route(job: RouteJob) -> RouteOutcome:

@@ -450,8 +450,11 @@ def _transposed(pair: PairStats) -> PairStats:
 # Running
 
 
-def sweep_jobs(spec: SweepSpec, run_dir: Path, agent_factory: Callable[[], Any]) -> list[RouteJob]:
-    """A job per point and repetition, point-major, each with the sweep's seed and wall budget."""
+def sweep_jobs(
+    spec: SweepSpec, run_dir: Path, agent_factory: Callable[[], Any], record_dir: Path | None = None
+) -> list[RouteJob]:
+    """A job per point and repetition, point-major, each with the sweep's seed and wall budget;
+    record_dir: where each route's rerun recording goes (None: no recordings)."""
     jobs = []
     for point in spec.points:
         for repetition in range(spec.repetitions):
@@ -464,6 +467,7 @@ def sweep_jobs(spec: SweepSpec, run_dir: Path, agent_factory: Callable[[], Any])
                     run_dir=Path(run_dir),
                     agent_factory=agent_factory,
                     wall_budget=spec.wall_budget,
+                    record_dir=record_dir,
                 )
             )
     return jobs
@@ -505,16 +509,18 @@ def run_sweep(
     checkpoint: str | None = None,
     progress: Callable[[Iterable[RouteOutcome], int], Iterable[RouteOutcome]] | None = None,
     table_format: str | None = None,
+    record_dir: Path | None = None,
 ) -> SweepResult:
     """Drive every point of the sweep not yet in run_dir (resuming what is there), then write the
-    table, the heat maps and summary.md. agent / checkpoint override the sweep file's."""
+    table, the heat maps and summary.md. agent / checkpoint override the sweep file's; record_dir:
+    where to write a rerun recording per route (`eval.recording`)."""
     run_dir = Path(run_dir)
     agent = agent or spec.agent
     checkpoint = checkpoint if checkpoint is not None else spec.checkpoint
     table_format = resolve_table_format(table_format)
     run_dir.mkdir(parents=True, exist_ok=True)
     claim_run_dir(run_dir, sweep_plan(spec, agent, checkpoint))
-    jobs = sweep_jobs(spec, run_dir, functools.partial(make_agent, agent, checkpoint))
+    jobs = sweep_jobs(spec, run_dir, functools.partial(make_agent, agent, checkpoint), record_dir)
     run = run_suite(jobs, run_dir, executor, progress)
     rows = sweep_rows(spec, jobs, run.records)
     axes = tuple(axis_stats(axis, rows) for axis in spec.axes)
