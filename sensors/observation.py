@@ -219,23 +219,30 @@ class SensorSuite:
 
     def _map_labels(self, world: WorldState) -> tuple[np.ndarray, np.ndarray]:
         ego = world.ego
-        c, s = math.cos(ego.yaw), math.sin(ego.yaw)
-        fx, fy = self.map_roi
-        out, classes = [], []
-        for line in world.map.polylines:
-            cls = MAP_CLASS_OF.get(line.kind)
-            if cls is None:
-                continue
-            pts = np.asarray(line.points, dtype=np.float64)
-            if cls is MapClass.CROSSING:
-                pts = np.concatenate([pts, pts[:1]])
-            d = pts - np.array([ego.x, ego.y])
-            local = np.column_stack([c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1]])
-            for piece in clip_polyline(densify(local, 0.5), fx, fy):
-                out.append(resample(piece, POLYLINE_POINTS))
-                classes.append(int(cls))
-        polylines = np.array(out).reshape(-1, POLYLINE_POINTS, 2)
-        return polylines, np.array(classes, dtype=np.int64)
+        return map_polyline_labels(world.map, ego.x, ego.y, ego.yaw, *self.map_roi, POLYLINE_POINTS)
+
+
+def map_polyline_labels(
+    map_data: MapData, x: float, y: float, yaw: float, half_x: float, half_y: float, points: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """Map label polylines in the ego frame at (x, y, yaw): every divider, boundary and crossing
+    clipped to |x| <= half_x, |y| <= half_y and resampled to `points` points (M, points, 2), with
+    their MapClass (M,)."""
+    c, s = math.cos(yaw), math.sin(yaw)
+    out, classes = [], []
+    for line in map_data.polylines:
+        cls = MAP_CLASS_OF.get(line.kind)
+        if cls is None:
+            continue
+        pts = np.asarray(line.points, dtype=np.float64)
+        if cls is MapClass.CROSSING:
+            pts = np.concatenate([pts, pts[:1]])
+        d = pts - np.array([x, y])
+        local = np.column_stack([c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1]])
+        for piece in clip_polyline(densify(local, 0.5), half_x, half_y):
+            out.append(resample(piece, points))
+            classes.append(int(cls))
+    return np.array(out).reshape(-1, points, 2), np.array(classes, dtype=np.int64)
 
 
 def densify(points: np.ndarray, step: float) -> np.ndarray:

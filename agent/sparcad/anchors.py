@@ -28,7 +28,7 @@ from agent.data import EpisodeLog
 from agent.sparcad.config import ModelConfig, get_config
 from agent.sparcad.det_head import COS, SIN, X, Y, Z, box_size_log, encode_boxes
 from agent.sparcad.inputs import COMMAND_INDEX
-from sensors.observation import MAP_CLASS_OF, MapClass, clip_polyline, densify, resample
+from sensors.observation import map_polyline_labels
 from sim.types import AGENT_HZ, Command
 
 logger = logging.getLogger(__name__)
@@ -174,24 +174,16 @@ def frame_labels(log: EpisodeLog, t: int, cfg: ModelConfig) -> FrameLabels:
             if actor in position:
                 future[i, k] = _to_ego(position[actor], ego) - local[near][i]
                 future_mask[i, k] = True
-    lines, classes = [], []
-    for line in log.map.polylines:
-        cls = MAP_CLASS_OF.get(line.kind)
-        if cls is None:
-            continue
-        pts = np.asarray(line.points, dtype=np.float64)
-        if cls is MapClass.CROSSING:
-            pts = np.concatenate([pts, pts[:1]])
-        for piece in clip_polyline(densify(_to_ego(pts, ego), 0.5), MAP_HALF_LENGTH, MAP_HALF_WIDTH):
-            lines.append(resample(piece, cfg.map_points))
-            classes.append(int(cls))
+    lines, classes = map_polyline_labels(
+        log.map, ego[0], ego[1], ego[2], MAP_HALF_LENGTH, MAP_HALF_WIDTH, cfg.map_points
+    )
     return FrameLabels(
         boxes=boxes,
         kinds=log.actor_kind[t][valid][near].astype(np.int64),
         agent_future=future,
         agent_future_mask=future_mask,
-        map_points=np.array(lines).reshape(-1, cfg.map_points, 2),
-        map_classes=np.array(classes, dtype=np.int64),
+        map_points=lines,
+        map_classes=classes,
         ego_future=np.asarray(log.plan[t], dtype=np.float64),
         command=COMMAND_INDEX[Command(int(log.command[t]))],
     )
