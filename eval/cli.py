@@ -241,6 +241,7 @@ def cmd_train(args: argparse.Namespace) -> int:
             stage1_steps=args.stage1_steps,
             stage2_steps=args.stage2_steps,
             lr=args.lr,
+            standing_weight=args.standing_weight,
             epoch_steps=args.epoch_steps,
             checkpoint_minutes=args.checkpoint_minutes,
             validation_sequences=args.validation_sequences,
@@ -342,6 +343,12 @@ def build_parser() -> argparse.ArgumentParser:
     trainer.add_argument("--stage1-steps", type=int, default=300, help="perception steps (default 300)")
     trainer.add_argument("--stage2-steps", type=int, default=900, help="end-to-end steps (default 900)")
     trainer.add_argument("--lr", type=float, default=3e-4, help="peak AdamW learning rate")
+    trainer.add_argument(
+        "--standing-weight",
+        type=float,
+        default=0.1,
+        help="how often sequences where the expert stands still are drawn, relative to the rest (0.1)",
+    )
     trainer.add_argument("--epoch-steps", type=int, default=300, help="validate every this many steps")
     trainer.add_argument("--validation-sequences", type=int, default=12, help="held-out sequences")
     trainer.add_argument(

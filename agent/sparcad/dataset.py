@@ -10,6 +10,10 @@ sweeps across the sequence; the model's temporal memory carries from frame to fr
 sequence. Which episode and tick a sequence starts at, and every random draw inside it, is a pure function
 of (seed, sequence number), so a run that stops at a sequence boundary resumes exactly.
 
+The expert stands still in about a quarter of the ticks (waiting for a gap, behind a blocked lane), almost
+always with a plan that stays put; sequences starting there are drawn less often (`SequenceSampler`), so
+"slow now, so stay slow" is not the cheapest thing for the planner to learn.
+
 Episodes are split into training and held-out validation episodes by a hash of the episode id.
 """
 
@@ -90,21 +94,34 @@ def split_episodes(files: list[Path], fraction: float) -> tuple[list[Path], list
     return train, val
 
 
+STANDING_SPEED = 1.0
+"""m/s: below this the expert is standing."""
+STANDING_PLAN_REACH = 2.0
+"""m: a standing expert whose plan ends within this distance holds still for the plan's 3 s."""
+
+
+def standing_ticks(speed: np.ndarray, plan: np.ndarray) -> np.ndarray:
+    """(T,) bool from speeds (T,) and expert plans (T, 6, 2): the expert stands and plans to stay."""
+    return (speed < STANDING_SPEED) & (np.linalg.norm(plan[:, -1], axis=-1) < STANDING_PLAN_REACH)
+
+
 class LogCache:
-    """Episode logs loaded on demand, the most recently used `size` kept in memory."""
+    """Episode logs loaded on demand, the most recently used `size` kept in memory. `standing[e]` (T_e,)
+    marks the ticks of episode e where the expert stands and plans to stay."""
 
     def __init__(self, files: list[Path], size: int = 16) -> None:
         self.files = files
         self.size = size
         self._logs: OrderedDict[int, EpisodeLog] = OrderedDict()
-        self.lengths = np.array([self._ticks(f) for f in files])
+        self.standing = [self._standing(f) for f in files]
+        self.lengths = np.array([len(s) for s in self.standing], dtype=np.int64)
 
     @staticmethod
-    def _ticks(path: Path) -> int:
+    def _standing(path: Path) -> np.ndarray:
         try:
             with np.load(path, allow_pickle=False) as z:
-                return int(z["time"].shape[0])
-        except (OSError, ValueError, KeyError) as exc:
+                return standing_ticks(z["ego"][:, 3], z["plan"])
+        except (OSError, ValueError, KeyError, IndexError) as exc:
             raise DataError(f"{path}: not a readable episode log ({exc})") from None
 
     def get(self, index: int) -> EpisodeLog:
@@ -127,14 +144,27 @@ class SequenceRef:
     seed: int
 
 
-def sequence_ref(lengths: np.ndarray, span: int, seed: int, number: int) -> SequenceRef:
-    """Sequence `number` of a run: every tick that can start a sequence of `span` ticks equally likely."""
-    starts = np.maximum(lengths - span, 0)
-    rng = np.random.default_rng([seed, number])
-    k = int(rng.integers(0, int(starts.sum())))
-    episode = int(np.searchsorted(np.cumsum(starts), k, side="right"))
-    start = k - int(np.cumsum(starts)[episode] - starts[episode])
-    return SequenceRef(episode, start, int(rng.integers(0, 2**31)))
+class SequenceSampler:
+    """Draws sequence starts: every tick that can start a sequence of `span` ticks, with weight
+    `standing_weight` where `standing` marks it and 1 elsewhere. `standing[e]` is (T_e,) bool."""
+
+    def __init__(self, standing: list[np.ndarray], span: int, standing_weight: float = 1.0) -> None:
+        if not 0.0 <= standing_weight <= 1.0:
+            raise DataError(f"standing weight {standing_weight}: allowed 0 <= w <= 1")
+        starts = [np.asarray(s[: max(len(s) - span, 0)], dtype=bool) for s in standing]
+        weights = np.concatenate([np.where(s, standing_weight, 1.0) for s in starts] + [np.zeros(0)])
+        self.episode_of = np.repeat(np.arange(len(starts)), [len(s) for s in starts])
+        self.start_of = np.concatenate([np.arange(len(s)) for s in starts] + [np.zeros(0, dtype=np.int64)])
+        self.cumulative = np.cumsum(weights)
+        if not len(self.cumulative) or self.cumulative[-1] <= 0:
+            raise DataError(f"no tick can start a sequence of {span} ticks with a non-zero weight")
+
+    def ref(self, seed: int, number: int) -> SequenceRef:
+        """Sequence `number` of a run with `seed`: a pure function of the two."""
+        rng = np.random.default_rng([seed, number])
+        k = int(np.searchsorted(self.cumulative, rng.random() * self.cumulative[-1], side="right"))
+        k = min(k, len(self.cumulative) - 1)
+        return SequenceRef(int(self.episode_of[k]), int(self.start_of[k]), int(rng.integers(0, 2**31)))
 
 
 @dataclass(frozen=True)

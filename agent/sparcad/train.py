@@ -42,9 +42,9 @@ from agent.sparcad.config import ModelConfig, get_config
 from agent.sparcad.dataset import (
     LogCache,
     SequenceRenderer,
+    SequenceSampler,
     batch_frame,
     episode_files,
-    sequence_ref,
     split_episodes,
 )
 from agent.sparcad.losses import compute_losses
@@ -81,6 +81,9 @@ class TrainConfig:
     # SparseDrive clips at 25 with a batch of 48; at a batch of 2 the median gradient norm is 60-100, and
     # 25 clipped every step, which left the planning head unlearnt after 600 steps (docs/training.md).
     grad_clip: float = 100.0
+    # The expert stands in ~25 % of the ticks, nearly always planning to stay; at full weight the
+    # planner learnt to stay stopped once slow and never left a standstill in closed loop (docs/training.md).
+    standing_weight: float = 0.1
     validation_fraction: float = 0.05
     validation_sequences: int = 12
     validation_length: int = 6
@@ -103,6 +106,8 @@ class TrainConfig:
             raise TrainError("--stage1-steps and --stage2-steps are both 0: nothing to train")
         if self.validation_length < 2:
             raise TrainError("--validation-length must be at least 2 (consistency compares frames)")
+        if not 0.0 < self.standing_weight <= 1.0:
+            raise TrainError(f"--standing-weight is {self.standing_weight}: allowed 0 < w <= 1")
         if not 0.0 <= self.validation_fraction < 1.0:
             raise TrainError(f"--validation-fraction is {self.validation_fraction}: allowed 0 <= f < 1")
 
@@ -281,6 +286,7 @@ def train(
     renderer = SequenceRenderer(model_cfg, logs)
     val_renderer = SequenceRenderer(model_cfg, LogCache(val_files)) if val_files else None
     span = (cfg.sequence_length - 1) * cfg.frame_interval + 1
+    sampler = SequenceSampler(logs.standing, span, cfg.standing_weight)
     provenance_command = command or " ".join(shlex.quote(a) for a in sys.argv)
     started = time.monotonic() - state.elapsed_s
     last_save = time.monotonic()
@@ -320,9 +326,7 @@ def train(
             if step == cfg.stage1_steps and step > 0:
                 state.optimizer = optimizer = make_optimizer(model, cfg)
             number = step // cfg.sequence_length
-            refs = [
-                sequence_ref(logs.lengths, span, cfg.seed, number * cfg.batch + b) for b in range(cfg.batch)
-            ]
+            refs = [sampler.ref(cfg.seed, number * cfg.batch + b) for b in range(cfg.batch)]
             streams = [renderer.render(ref, cfg.sequence_length, cfg.frame_interval) for ref in refs]
             model.reset_memory()
         inputs, targets = batch_frame(streams, frame)

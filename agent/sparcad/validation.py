@@ -15,7 +15,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 import torch
 
-from agent.sparcad.dataset import PLAN_TICKS, SequenceRenderer, relative_pose, sequence_ref
+from agent.sparcad.dataset import PLAN_TICKS, SequenceRenderer, SequenceSampler, relative_pose
 from agent.sparcad.det_head import VX, VY, X, Y
 from agent.sparcad.losses import compute_losses
 from agent.sparcad.model import ModelOutput, SparcAdModel
@@ -65,8 +65,10 @@ def validate(
     plans, truths, futures = [], [], []
     first_plans, last_plans, transforms = [], [], []
     loss_sum, loss_count = 0.0, 0
+    # Held-out sequences are drawn uniformly, standing ticks included: the metrics describe the data as it is.
+    sampler = SequenceSampler(renderer.logs.standing, span)
     for k in range(cfg.validation_sequences):
-        ref = sequence_ref(renderer.logs.lengths, span, cfg.seed + VALIDATION_SEED, k)
+        ref = sampler.ref(cfg.seed + VALIDATION_SEED, k)
         samples = renderer.render(ref, span, 1)
         model.reset_memory()
         sequence_plans = []

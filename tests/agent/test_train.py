@@ -19,10 +19,12 @@ from agent.sparcad import config as config_module
 from agent.sparcad.checkpoint import load_checkpoint
 from agent.sparcad.dataset import (
     PLAN_TICKS,
+    DataError,
+    SequenceSampler,
     episode_files,
     future_boxes,
     relative_pose,
-    sequence_ref,
+    standing_ticks,
     validation_rank,
 )
 from agent.sparcad.train import TrainConfig, TrainError, train
@@ -156,14 +158,43 @@ def test_relative_poses_compose_to_identity(a, b):
 
 
 @settings(max_examples=50, deadline=None)
-@given(st.lists(st.integers(0, 60), min_size=1, max_size=6), st.integers(1, 8), st.integers(0, 10**6))
-def test_sequences_fit_their_episode_and_depend_only_on_seed_and_number(lengths, span, number):
-    lengths = np.array(lengths)
-    if (np.maximum(lengths - span, 0)).sum() == 0:
+@given(
+    st.lists(st.lists(st.booleans(), max_size=60), min_size=1, max_size=6),
+    st.integers(1, 8),
+    st.sampled_from([0.0, 0.1, 1.0]),
+    st.integers(0, 10**6),
+)
+def test_sequences_fit_their_episode_and_depend_only_on_seed_and_number(standing, span, weight, number):
+    standing = [np.array(s, dtype=bool) for s in standing]
+    starts = [s[: max(len(s) - span, 0)] for s in standing]
+    if sum(len(s) for s in starts) == 0 or (weight == 0.0 and all(s.all() for s in starts)):
+        with pytest.raises(DataError):
+            SequenceSampler(standing, span, weight)
         return
-    ref = sequence_ref(lengths, span, 3, number)
-    assert ref == sequence_ref(lengths, span, 3, number)
-    assert 0 <= ref.start and ref.start + span <= lengths[ref.episode]
+    sampler = SequenceSampler(standing, span, weight)
+    ref = sampler.ref(3, number)
+    assert ref == SequenceSampler(standing, span, weight).ref(3, number)
+    assert 0 <= ref.start and ref.start + span <= len(standing[ref.episode])
+    if weight == 0.0:
+        assert not standing[ref.episode][ref.start]
+
+
+def test_standing_starts_are_drawn_in_proportion_to_their_weight():
+    # 30 standing and 70 moving start ticks at weight 0.2: P(standing) = 6 / (6 + 70).
+    standing = [np.r_[np.ones(30, bool), np.zeros(70, bool), np.zeros(4, bool)]]
+    sampler = SequenceSampler(standing, 4, 0.2)
+    draws = 20000
+    hits = sum(standing[0][sampler.ref(0, k).start] for k in range(draws))
+    p = 6 / 76
+    assert abs(hits / draws - p) < 4 * np.sqrt(p * (1 - p) / draws)
+
+
+def test_standing_ticks_need_both_a_standstill_and_a_plan_that_stays():
+    plan_stay = np.zeros((6, 2))
+    plan_go = np.stack([np.linspace(0.5, 3.0, 6), np.zeros(6)], axis=-1)
+    speed = np.array([0.0, 0.0, 5.0, 0.99])
+    plans = np.stack([plan_stay, plan_go, plan_stay, plan_stay])
+    assert standing_ticks(speed, plans).tolist() == [True, False, False, True]
 
 
 def test_future_boxes_follow_the_logged_actors(tiny_data):
