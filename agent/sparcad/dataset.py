@@ -205,6 +205,8 @@ def future_boxes(log: EpisodeLog, t: int, steps: int, radius: float) -> FutureBo
         if later >= len(log):
             break
         v = log.actor_valid[later]
+        if not v.any():
+            continue
         later_ids = log.actor_id[later][v]
         order = np.argsort(later_ids)
         pos = np.searchsorted(later_ids[order], ids)

@@ -3,6 +3,7 @@ exact resume, and the errors for bad settings."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 
@@ -195,6 +196,15 @@ def test_standing_ticks_need_both_a_standstill_and_a_plan_that_stays():
     speed = np.array([0.0, 0.0, 5.0, 0.99])
     plans = np.stack([plan_stay, plan_go, plan_stay, plan_stay])
     assert standing_ticks(speed, plans).tolist() == [True, False, False, True]
+
+
+def test_future_boxes_of_actors_that_leave_the_log_are_masked(tiny_data):
+    log = EpisodeLog.load(episode_files(tiny_data)[0])
+    t = len(log) // 3
+    valid = log.actor_valid.copy()
+    valid[t + 1 :] = False
+    future = future_boxes(dataclasses.replace(log, actor_valid=valid), t, 6, 50.0)
+    assert len(future.centres) > 0 and not future.mask.any()
 
 
 def test_future_boxes_follow_the_logged_actors(tiny_data):
