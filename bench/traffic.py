@@ -109,8 +109,10 @@ def libsumo_step_ms(n: int, ticks: int) -> float:
 
 def readout_ms(n: int, ticks: int) -> tuple[float, float, float, int]:
     """Milliseconds per libsumo step: alone, then reading position, angle and speed of every vehicle
-    with plain getters, then with subscriptions (which libsumo fills during the step)."""
+    with plain getters mapped over the ids (as the backend does), then with subscriptions (which
+    libsumo fills during the step)."""
     import libsumo
+    from libsumo import _libsumo
     from libsumo import constants as tc
 
     from sim.backends.sumo import SumoBackend
@@ -118,8 +120,9 @@ def readout_ms(n: int, ticks: int) -> tuple[float, float, float, int]:
     vehicle = libsumo.vehicle
 
     def getters() -> None:
-        for v in vehicle.getIDList():
-            vehicle.getPosition(v), vehicle.getAngle(v), vehicle.getSpeed(v)
+        ids = vehicle.getIDList()
+        for getter in (_libsumo.vehicle_getPosition, _libsumo.vehicle_getAngle, _libsumo.vehicle_getSpeed):
+            list(map(getter, ids))
 
     def subscriptions() -> None:
         vehicle.getAllSubscriptionResults()

@@ -16,7 +16,8 @@ SystemExit so that `finally` blocks run); libsumo runs inside this process, so n
 behind.
 
 States are read with plain getters: with libsumo they are cheaper than subscriptions
-(REFERENCE.md section 4; `bench/traffic.py` measures both).
+(REFERENCE.md section 4; `bench/traffic.py` measures both), and mapped over the id lists, so that
+a tick makes no Python call per vehicle.
 """
 
 from __future__ import annotations
@@ -29,11 +30,14 @@ import os
 import signal
 import tempfile
 import threading
+from itertools import chain
 from pathlib import Path
 from types import FrameType
+from typing import NamedTuple
 
 import libsumo
 import numpy as np
+from libsumo import _libsumo
 
 from sim.backends.base import FlowSpec, PedestrianSpec, PlacedActor, SignalPlan, SpawnSpec, TrafficSpec
 from sim.backends.sumo_net import (
@@ -53,6 +57,17 @@ FLOW_CLEAR = 12.0  # m: a flow waits while its last vehicle is still this close 
 ROUTE_MAX_EDGES = 40
 PLACED_TYPE = "placed"
 WALKER_TYPE = "walker"
+
+# The SWIG functions under libsumo's Python wrappers: each wrapper is one more Python call, and at
+# 200 vehicles the ~600 getter calls a tick take a third longer through them.
+_vehicle_ids = _libsumo.vehicle_getIDList
+_vehicle_position = _libsumo.vehicle_getPosition
+_vehicle_angle = _libsumo.vehicle_getAngle
+_vehicle_speed = _libsumo.vehicle_getSpeed
+_person_ids = _libsumo.person_getIDList
+_person_position = _libsumo.person_getPosition
+_person_angle = _libsumo.person_getAngle
+_person_speed = _libsumo.person_getSpeed
 
 _VCLASS = {
     ActorKind.CAR: "passenger",
@@ -208,7 +223,7 @@ class SumoBackend:
         self._ids: dict[str, int] = {}
         # id, kind, length, width, height, front bumper to box centre, light on
         self._info: dict[str, tuple[float, ...]] = {}
-        self._static: dict[tuple, np.ndarray] = {}
+        self._fixed: _Fixed | None = None
         self._placed: dict[int, PlacedActor] = {}
         self._in_sumo: set[int] = set()
         self._on_lane: dict[tuple[float, float], bool] = {}
@@ -477,39 +492,87 @@ class SumoBackend:
         self._time += dt
 
     def actors(self) -> ActorArray:
-        vehicle, person = libsumo.vehicle, libsumo.person
-        position, angle, speed = vehicle.getPosition, vehicle.getAngle, vehicle.getSpeed
-        vids = [v for v in vehicle.getIDList() if v[0] != "p"]
-        pids = person.getIDList()
         placed = [a for a in self._placed.values() if a.id != 0]
-        # (x, y, heading clockwise from north in degrees, speed): SUMO's convention, in which a
-        # vehicle's position is its front bumper; ours are box centres.
-        rows = [(a.x, a.y, 90.0 - math.degrees(a.yaw), a.speed) for a in placed]
-        rows += [(*position(v), angle(v), speed(v)) for v in vids]
-        rows += [(*person.getPosition(p), person.getAngle(p), person.getSpeed(p)) for p in pids]
-        key = (tuple(vids), tuple(pids))
-        sumo_static = self._static.get(key)
-        if sumo_static is None:  # usually the same actors as last tick
-            sumo_static = np.array([self._info[v] for v in (*vids, *pids)], dtype=np.float64).reshape(-1, 7)
-            self._static = {key: sumo_static}
         # (id, kind, length, width, height, front bumper to box centre, light on) per actor
         ours = [(a.id, int(a.kind), *a.lwh, 0.0, float(a.light_on)) for a in placed]
-        static = np.concatenate([np.array(ours, dtype=np.float64).reshape(-1, 7), sumo_static])
-        state = np.array(rows, dtype=np.float64).reshape(-1, 4)
-        yaw = np.radians(90.0 - state[:, 2])
-        heading = np.stack([np.cos(yaw), np.sin(yaw)], axis=1)
+        key = (_vehicle_ids(), _person_ids(), ours)
+        fixed = self._fixed
+        if fixed is None or key != fixed.key:  # usually the same actors as last tick
+            fixed = self._fixed = self._fixed_part(key)
+        vids, pids, n = fixed.vids, fixed.pids, len(fixed.id)
+        # All positions (x, y), then all headings (clockwise from north in degrees), then all
+        # speeds, in one pass that makes no Python call per actor. SUMO's convention: a vehicle's
+        # position is its front bumper; ours are box centres.
+        state = np.fromiter(
+            chain(
+                chain.from_iterable((a.x, a.y) for a in placed),
+                chain.from_iterable(map(_vehicle_position, vids)),
+                chain.from_iterable(map(_person_position, pids)),
+                (90.0 - math.degrees(a.yaw) for a in placed),
+                map(_vehicle_angle, vids),
+                map(_person_angle, pids),
+                (a.speed for a in placed),
+                map(_vehicle_speed, vids),
+                map(_person_speed, pids),
+            ),
+            np.float64,
+            4 * n,
+        )
+        yaw = np.radians(90.0 - state[2 * n : 3 * n])
+        heading = np.empty((n, 2))
+        heading[:, 0] = np.cos(yaw)
+        heading[:, 1] = np.sin(yaw)
+        front = state[: 2 * n].reshape(n, 2)
+        xyz = np.concatenate([front - heading * fixed.offset, fixed.half_height], axis=1)
+        velocity = state[3 * n :, None] * heading
+        if fixed.order is not None:
+            xyz, yaw, velocity = xyz[fixed.order], yaw[fixed.order], velocity[fixed.order]
+        return ActorArray(
+            id=fixed.id,
+            kind=fixed.kind,
+            xyz=xyz,
+            yaw=yaw,
+            lwh=fixed.lwh,
+            velocity=velocity,
+            valid=fixed.valid,
+            light_on=fixed.light_on,
+        )
+
+    def _fixed_part(self, key: tuple) -> _Fixed:
+        vehicle_ids, pids, ours = key
+        vids = [v for v in vehicle_ids if v[0] != "p"]
+        static = np.array(ours + [self._info[v] for v in (*vids, *pids)], dtype=np.float64).reshape(-1, 7)
         ids = static[:, 0].astype(np.int64)
-        fields = {
-            "id": ids,
-            "kind": static[:, 1].astype(np.int8),
-            "xyz": np.concatenate([state[:, :2] - heading * static[:, 5:6], static[:, 4:5] / 2], axis=1),
-            "yaw": yaw,
-            "lwh": static[:, 2:5],
-            "velocity": state[:, 3:4] * heading,
-            "valid": np.ones(len(ids), dtype=bool),
-            "light_on": static[:, 6] > 0,
-        }
-        if np.any(ids[1:] <= ids[:-1]):
-            order = np.argsort(ids, kind="stable")
-            fields = {name: value[order] for name, value in fields.items()}
-        return ActorArray(**fields)
+        order = np.argsort(ids, kind="stable") if np.any(ids[1:] <= ids[:-1]) else None
+        # Contiguous, so that ActorArray takes them as they are (it freezes them: ticks share them).
+        columns = (
+            ids,
+            static[:, 1].astype(np.int8),
+            static[:, 2:5],
+            np.ones(len(ids), dtype=bool),
+            static[:, 6] > 0,
+        )
+        if order is not None:
+            columns = tuple(column[order] for column in columns)
+        return _Fixed(
+            key, vids, pids, static[:, 5:6], static[:, 4:5] / 2, order, *map(np.ascontiguousarray, columns)
+        )
+
+
+class _Fixed(NamedTuple):
+    """The readout's part that holds while SUMO has the same actors and the placed ones keep their
+    id, kind, size and light: the SUMO ids to read, per-actor columns in read order (offset: front
+    bumper to box centre; half_height: box centre height), `order` from read order to ascending ids
+    (None: already ascending), and the ActorArray columns that do not move, in id order."""
+
+    key: tuple
+    vids: list[str]
+    pids: tuple[str, ...]
+    offset: np.ndarray
+    half_height: np.ndarray
+    order: np.ndarray | None
+    id: np.ndarray
+    kind: np.ndarray
+    lwh: np.ndarray
+    valid: np.ndarray
+    light_on: np.ndarray

@@ -232,6 +232,64 @@ def test_a_pedestrian_on_a_crossing_appears_and_stops_sumo_traffic(backend):
     assert car_y[-1] > 20.0  # and drives on once the pedestrian has crossed
 
 
+def test_actors_are_what_libsumo_reports_in_id_order_as_they_come_and_go(backend):
+    """Through departures, arrivals, a pedestrian and a scripted actor placed and removed, every
+    tick's ActorArray holds exactly SUMO's vehicles and persons and the scripted actor, by id, at
+    the states libsumo's own getters give."""
+    layout = four_way_junction("r", 60.0)
+    m = layout.map_data()
+    traffic = TrafficSpec(
+        (SpawnSpec(("o3", "i3", 0), 20.0, 8.0, 8.0, destination="o1~"),),
+        seed=0,
+        flows=(FlowSpec(("o0", "i0", 0), 4.0, 9.0, destination="o2~"),),
+        pedestrians=(PedestrianSpec((4.5, 7.5), (-4.5, 7.5), 1.0, depart=3.0),),
+    )
+    backend.reset(layout, m, traffic, EgoState(-60.0, -1.75, 0.0, 0.0))
+    vehicle, person = libsumo.vehicle, libsumo.person
+    truck = PlacedActor(5, ActorKind.TRUCK, -30.0, -1.75, 0.1, 1.0, (6.0, 2.4, 3.0), True)
+    interleaved = 0  # ticks on which SUMO's order is not the id order (a flow car after the walker)
+    for tick in range(int(40.0 / DT)):
+        placed = [truck] if 100 <= tick < 300 else []
+        backend.place([ego(-60.0, -1.75, 0.0)] + placed)
+        backend.step(DT)
+        actors = backend.actors()
+        # id: (x, y, yaw, speed, length, light on)
+        expected = {a.id: (a.x, a.y, a.yaw, a.speed, a.lwh[0], a.light_on) for a in placed}
+        for v in vehicle.getIDList():
+            if not v.startswith("p"):
+                yaw = np.radians(90.0 - vehicle.getAngle(v))
+                x, y = vehicle.getPosition(v)
+                half = vehicle.getLength(v) / 2
+                expected[int(v[1:])] = (
+                    x - half * np.cos(yaw),
+                    y - half * np.sin(yaw),
+                    yaw,
+                    vehicle.getSpeed(v),
+                    2 * half,
+                    False,
+                )
+        for p in person.getIDList():
+            yaw = np.radians(90.0 - person.getAngle(p))
+            expected[int(p[1:])] = (
+                *person.getPosition(p),
+                yaw,
+                person.getSpeed(p),
+                person.getLength(p),
+                False,
+            )
+        ids = [int(v[1:]) for v in vehicle.getIDList() if not v.startswith("p")]
+        interleaved += any(i < j for i in [int(p[1:]) for p in person.getIDList()] for j in ids)
+        assert actors.id.tolist() == sorted(expected)
+        rows = np.array([expected[i] for i in sorted(expected)], dtype=np.float64).reshape(-1, 6)
+        np.testing.assert_allclose(actors.xyz[:, :2], rows[:, :2], atol=1e-9)
+        np.testing.assert_allclose(actors.yaw, rows[:, 2], atol=1e-9)
+        heading = np.stack([np.cos(rows[:, 2]), np.sin(rows[:, 2])], axis=1)
+        np.testing.assert_allclose(actors.velocity, rows[:, 3:4] * heading, atol=1e-9)
+        np.testing.assert_allclose(actors.lwh[:, 0], rows[:, 4])
+        assert actors.light_on.tolist() == rows[:, 5].astype(bool).tolist()
+    assert interleaved > 0
+
+
 def test_the_same_seed_gives_the_same_traffic():
     layout = LAYOUTS["signalised junction"]
     m = layout.map_data()
