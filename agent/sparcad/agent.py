@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import ctypes
 import logging
 from pathlib import Path
 
@@ -20,6 +21,29 @@ from sim.types import Observation, Plan
 logger = logging.getLogger(__name__)
 
 UNTRAINED_SEED = 0
+# glibc's mallopt parameters: hand freed memory back to the kernel only beyond this much at the top of
+# the heap; serve allocations up to this size from the heap rather than from fresh mappings.
+_M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3
+KEEP_FREED_BYTES = 1 << 30
+# Above the `paper` config's largest feature maps; older glibc accept at most 32 MB.
+HEAP_ALLOCATION_BYTES, OLD_GLIBC_HEAP_ALLOCATION_BYTES = 256 << 20, 32 << 20
+
+
+def keep_freed_memory() -> None:
+    """Let the process keep the memory a step frees for the next step (glibc; elsewhere nothing happens).
+
+    A `small` step allocates and frees some 100 MB of feature maps, most of it in blocks of megabytes.
+    With glibc's defaults those blocks go back to the kernel when freed and the next step faults them in
+    again, zeroed: about 9000 page faults per step, 10 to 20 ms of system time on a CPU. The setting is
+    process-wide: freed memory stays with the process (its resident size stays at its peak).
+    """
+    try:
+        libc = ctypes.CDLL("libc.so.6")
+    except OSError:
+        return
+    if not libc.mallopt(_M_MMAP_THRESHOLD, HEAP_ALLOCATION_BYTES):
+        libc.mallopt(_M_MMAP_THRESHOLD, OLD_GLIBC_HEAP_ALLOCATION_BYTES)
+    libc.mallopt(_M_TRIM_THRESHOLD, KEEP_FREED_BYTES)
 
 
 class SparcAdAgent:
@@ -56,6 +80,8 @@ class SparcAdAgent:
                 info.provenance.steps,
             )
         self.model = model.to(self.device).eval()
+        if self.device.type == "cpu":
+            keep_freed_memory()
         self.model.image_encoder.fold_batchnorm()
         self.config: ModelConfig = model.cfg
         self.image_size: tuple[int, int] = self.config.image_size

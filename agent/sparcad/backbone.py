@@ -15,6 +15,8 @@ from torch import nn
 from torch.nn import functional as F
 from torch.nn.utils.fusion import fuse_conv_bn_eval
 
+from agent.sparcad.ops import FeatureMaps
+
 EQUAL_FOCAL = 100.0
 
 
@@ -105,28 +107,36 @@ class Conv1x1(nn.Linear):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return super().forward(x.permute(0, 2, 3, 1)).permute(0, 3, 1, 2)
 
+    def rows_into(self, x: torch.Tensor, out: torch.Tensor) -> torch.Tensor:
+        """The output's pixels as rows (N*H*W, C_out) written into out (no autograd): the product
+        `forward` computes, without a copy into a table afterwards. x (N, C_in, H, W) channels-last."""
+        return torch.addmm(
+            self.bias, x.permute(0, 2, 3, 1).reshape(-1, self.in_features), self.weight.t(), out=out
+        )
+
 
 def add_upsampled(fine: torch.Tensor, coarse: torch.Tensor) -> torch.Tensor:
-    """fine + coarse upsampled to fine's size by nearest neighbour (F.interpolate's "nearest").
+    """fine + coarse upsampled to fine's size by nearest neighbour (F.interpolate's "nearest"), added into
+    fine in place (the FPN's own lateral output, read by nothing else) and returned.
 
-    When fine is exactly twice coarse's size (every level of the configs' image sizes), each coarse pixel
-    is broadcast over its 2 x 2 block of fine pixels, without the upsampled map: F.interpolate is several
-    times slower on channels-last maps. The result is channels-last.
+    When fine is exactly twice coarse's size (every level of the configs' image sizes) and channels-last,
+    each coarse pixel is broadcast over its 2 x 2 block of fine pixels, without the upsampled map:
+    F.interpolate is several times slower on channels-last maps.
     """
     n, c, h, w = coarse.shape
-    if fine.shape[-2:] != (2 * h, 2 * w):
-        return fine + F.interpolate(coarse, size=fine.shape[-2:], mode="nearest")
-    blocks = (
-        fine.permute(0, 2, 3, 1).reshape(n, h, 2, w, 2, c) + coarse.permute(0, 2, 3, 1)[:, :, None, :, None]
-    )
-    return blocks.view(n, 2 * h, 2 * w, c).permute(0, 3, 1, 2)
+    if fine.shape[-2:] != (2 * h, 2 * w) or not fine.is_contiguous(memory_format=torch.channels_last):
+        return fine.add_(F.interpolate(coarse, size=fine.shape[-2:], mode="nearest"))
+    blocks = fine.permute(0, 2, 3, 1).view(n, h, 2, w, 2, c)
+    blocks.add_(coarse.permute(0, 2, 3, 1)[:, :, None, :, None])
+    return fine
 
 
 class FPN(nn.Module):
-    """Feature pyramid over the four ResNet stages, every level `dims` channels."""
+    """Feature pyramid over the four ResNet stages, every level `dims` channels, as `FeatureMaps`."""
 
     def __init__(self, in_channels: tuple[int, ...], dims: int, separable: bool) -> None:
         super().__init__()
+        self.dims, self.separable = dims, separable
         self.lateral = nn.ModuleList(Conv1x1(c, dims) for c in in_channels)
         self.output = nn.ModuleList(
             nn.Sequential(nn.Conv2d(dims, dims, 3, padding=1, groups=dims), Conv1x1(dims, dims))
@@ -135,15 +145,26 @@ class FPN(nn.Module):
             for _ in in_channels
         )
 
-    def forward(self, feats: list[torch.Tensor]) -> list[torch.Tensor]:
+    def forward(self, feats: list[torch.Tensor]) -> FeatureMaps:
         laterals = [conv(f) for conv, f in zip(self.lateral, feats, strict=True)]
         for i in range(len(laterals) - 1, 0, -1):
             laterals[i - 1] = add_upsampled(laterals[i - 1], laterals[i])
-        return [conv(f) for conv, f in zip(self.output, laterals, strict=True)]
+        if torch.is_grad_enabled() or not self.separable:
+            return FeatureMaps([conv(f) for conv, f in zip(self.output, laterals, strict=True)])
+        # Without autograd the pointwise convolutions write straight into the sampling table.
+        rows = laterals[0].new_empty(sum(f.numel() for f in laterals) // self.dims, self.dims)
+        maps, start = [], 0
+        for conv, f in zip(self.output, laterals, strict=True):
+            n, _, h, w = f.shape
+            level = conv[1].rows_into(conv[0](f), rows[start : start + n * h * w])
+            maps.append(level.view(n, h, w, -1).permute(0, 3, 1, 2))
+            start += n * h * w
+        return FeatureMaps(maps, rows)
 
 
 class ImageEncoder(nn.Module):
-    """ResNet + FPN applied to every camera image of the batch: (B*N, 3, H, W) -> 4 levels (B*N, C, h, w)."""
+    """ResNet + FPN applied to every camera image of the batch: (B*N, 3, H, W) -> 4 levels (B*N, C, h, w)
+    (`FeatureMaps`)."""
 
     def __init__(self, depth: int, width: int, dims: int, separable: bool) -> None:
         super().__init__()
@@ -162,7 +183,7 @@ class ImageEncoder(nn.Module):
                 module[0] = fuse_conv_bn_eval(module[0], module[1])
                 module[1] = nn.Identity()
 
-    def forward(self, images: torch.Tensor) -> list[torch.Tensor]:
+    def forward(self, images: torch.Tensor) -> FeatureMaps:
         return self.neck(self.backbone(images))
 
 

@@ -21,16 +21,20 @@ from agent.sparcad.ops import FFN, FeatureMaps, project_points, segment_attentio
 
 
 def add_splat(
-    features: FeatureMaps, values: torch.Tensor, image: torch.Tensor, grid: torch.Tensor
-) -> list[torch.Tensor]:
-    """The feature maps (all levels, one group) plus values (V, L, C) splatted at grid_sample coordinates
-    grid (V, 2) of images image (V,), level by level.
+    features: FeatureMaps,
+    values: torch.Tensor,
+    image: torch.Tensor,
+    grid: torch.Tensor,
+    inplace: bool = False,
+) -> FeatureMaps:
+    """The feature maps (all levels) plus values (V, L, C) splatted at grid_sample coordinates grid (V, 2)
+    of images image (V,), level by level.
 
     The splat is the adjoint of bilinear sampling, normalised: each value spreads over its four
     neighbouring cells with the bilinear weights and each cell reached gets the weighted mean of what
-    reached it; the rest of the maps is unchanged. Returns the maps, channels-last.
+    reached it; the rest of the maps is unchanged. Returns new maps, channels-last; with `inplace` (no
+    autograd), features itself with the values added into its rows.
     """
-    assert features.groups == 1
     index, weight = features.corners(image, grid)
     index, weight = index.flatten(), weight.flatten()
     c = values.shape[-1]
@@ -38,12 +42,7 @@ def add_splat(
     spread = values[:, :, None, :].expand(-1, -1, 4, -1).reshape(-1, c) * weight[:, None]
     acc = values.new_zeros(len(cells), c).index_add(0, slot, spread)
     total = values.new_zeros(len(cells)).index_add(0, slot, weight)
-    rows = features.table[0].index_add(0, cells, acc / total.clamp_min(1e-6)[:, None])
-    out = []
-    for fmap, start in zip(features.maps, features.offsets.tolist(), strict=True):
-        n, _, h, w = fmap.shape
-        out.append(rows[start : start + n * h * w].view(n, h, w, c).permute(0, 3, 1, 2))
-    return out
+    return features.add_rows(cells, acc / total.clamp_min(1e-6)[:, None], inplace)
 
 
 class FrustumFusion(nn.Module):
@@ -67,17 +66,17 @@ class FrustumFusion(nn.Module):
         radar_feat: torch.Tensor,
         radar_xyz: torch.Tensor,
         radar_mask: torch.Tensor,
-        feature_maps: list[torch.Tensor],
+        features: FeatureMaps,
         projection: torch.Tensor,
         image_wh: tuple[int, int],
-    ) -> tuple[torch.Tensor, list[torch.Tensor]]:
-        """radar_feat (B, P, C); radar_xyz (B, P, 3); feature_maps: FPN levels (B*M, C, h, w)."""
+    ) -> tuple[torch.Tensor, FeatureMaps]:
+        """radar_feat (B, P, C); radar_xyz (B, P, 3); features: FPN levels (B*M, C, h, w), without autograd
+        updated in place (copying the whole table would cost more than the rest of the fusion)."""
         b, p, c = radar_feat.shape
         m, lv, h = self.num_cams, self.num_levels, self.heads
         grid, visible = project_points(radar_xyz, projection, image_wh)
         visible = visible & radar_mask[:, None, :]
         bi, mi, pi = visible.nonzero(as_tuple=True)
-        features = FeatureMaps(feature_maps, 1)
         points, image = grid[bi, mi, pi], bi * m + mi
         tokens = features.sample(image, points) + self.camera_embed[mi, None] + self.level_embed
         keys = torch.cat([tokens.view(-1, c), self.null_token.expand(b * p, c)]).view(-1, h, c // h)
@@ -90,4 +89,4 @@ class FrustumFusion(nn.Module):
         radar_feat = self.norm1(radar_feat + fused)
         radar_feat = self.norm2(self.ffn(radar_feat)) * radar_mask[..., None]
         values = self.to_image(radar_feat[bi, pi]).view(-1, lv, c)
-        return radar_feat, add_splat(features, values, image, points)
+        return radar_feat, add_splat(features, values, image, points, inplace=not torch.is_grad_enabled())

@@ -26,6 +26,8 @@ from sim.types import Command, Observation
 
 IMAGE_MEAN = (123.675, 116.28, 103.53)
 IMAGE_STD = (58.395, 57.12, 57.375)
+_IMAGE_MEAN = torch.tensor(IMAGE_MEAN)[:, None, None]
+_IMAGE_STD = torch.tensor(IMAGE_STD)[:, None, None]
 # Bench2Drive's six commands onto the planner's three (right, left, straight), SparseDrive's order.
 COMMAND_INDEX = {
     Command.RIGHT: 0,
@@ -98,19 +100,22 @@ def radar_array(obs: Observation, max_points: int) -> np.ndarray:
 def _images(obs: Observation, size: tuple[int, int]) -> tuple[torch.Tensor, np.ndarray]:
     if obs.images is None or obs.cam_intrinsics is None or obs.cam2ego is None:
         raise ValueError("the SpaRC-AD agent needs camera images, intrinsics and cam2ego in the Observation")
-    images = torch.from_numpy(np.ascontiguousarray(obs.images)).permute(0, 3, 1, 2).float()
+    images = torch.from_numpy(np.ascontiguousarray(obs.images)).permute(0, 3, 1, 2)
     intrinsics = np.array(obs.cam_intrinsics, dtype=np.float64)
     h, w = images.shape[-2:]
     if (h, w) != tuple(size):
         sy, sx = size[0] / h, size[1] / w
-        images = F.interpolate(images, size=size, mode="bilinear", align_corners=False, antialias=True)
+        images = F.interpolate(
+            images.float(), size=size, mode="bilinear", align_corners=False, antialias=True
+        )
         intrinsics[:, 0, 0] *= sx
         intrinsics[:, 1, 1] *= sy
         intrinsics[:, 0, 2] = (intrinsics[:, 0, 2] + 0.5) * sx - 0.5
         intrinsics[:, 1, 2] = (intrinsics[:, 1, 2] + 0.5) * sy - 0.5
-    mean = torch.tensor(IMAGE_MEAN)[:, None, None]
-    std = torch.tensor(IMAGE_STD)[:, None, None]
-    return (images - mean) / std, intrinsics
+    elif images.dtype != torch.uint8:
+        images = images.float()
+    # uint8 minus the float mean converts on the fly: one pass over the pixels fewer, the same values.
+    return (images - _IMAGE_MEAN).div_(_IMAGE_STD), intrinsics
 
 
 def projection_matrices(intrinsics: np.ndarray, cam2ego: np.ndarray) -> np.ndarray:

@@ -22,7 +22,6 @@ from agent.sparcad.fusion import FrustumFusion
 from agent.sparcad.inputs import Inputs
 from agent.sparcad.map_head import MapHead
 from agent.sparcad.motion import MotionOutput, MotionPlanningHead, rescore_plans
-from agent.sparcad.ops import FeatureMaps
 from agent.sparcad.radar_encoder import RadarEncoder
 
 DET_ANCHORS = "det_head.bank.anchor"
@@ -105,22 +104,22 @@ class SparcAdModel(nn.Module):
         cfg = self.cfg
         b, m = inputs.images.shape[:2]
         images = inputs.images.flatten(0, 1).contiguous(memory_format=torch.channels_last)
-        feature_maps = self.image_encoder(images)
+        features = self.image_encoder(images)
         depth = None
         if self.training if with_depth is None else with_depth:
             focal = inputs.intrinsics[..., 0, 0].flatten()
-            depth = self.depth_head(feature_maps[: cfg.depth_levels], focal)
+            depth = self.depth_head(features.maps[: cfg.depth_levels], focal)
         radar_feat = radar_xyz = radar_mask = None
         if cfg.radar:
             if inputs.radar is None or inputs.radar_mask is None:
                 raise ValueError("this model uses radar but the inputs have no radar points")
             radar_xyz, radar_mask = inputs.radar[..., :3], inputs.radar_mask
             radar_feat = self.radar_encoder(inputs.radar, radar_mask)
-            radar_feat, feature_maps = self.fusion(
-                radar_feat, radar_xyz, radar_mask, feature_maps, inputs.projection, inputs.image_wh
+            radar_feat, features = self.fusion(
+                radar_feat, radar_xyz, radar_mask, features, inputs.projection, inputs.image_wh
             )
         scene = Scene(
-            features=FeatureMaps(feature_maps, cfg.weight_groups),
+            features=features,
             projection=inputs.projection,
             image_wh=inputs.image_wh,
             radar_feat=radar_feat,

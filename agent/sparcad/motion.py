@@ -206,16 +206,19 @@ def box_corners(
 
 
 def boxes_overlap(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    """Whether convex quadrilaterals a and b (..., 4, 2), broadcast together, overlap (separating axes)."""
-    a, b = torch.broadcast_tensors(a, b)
-    separated = torch.zeros(a.shape[:-2], dtype=torch.bool, device=a.device)
+    """Whether convex quadrilaterals a and b (..., 4, 2), broadcast together, overlap (separating axes).
+
+    Each polygon's axes and its projections onto them are worked out before broadcasting (the ego's plans
+    against every agent would repeat them for each pair); only the cross projections are pairwise.
+    """
+    separated = None
     for poly in (a, b):
         edges = torch.roll(poly, -1, dims=-2) - poly
         axes = torch.stack([-edges[..., 1], edges[..., 0]], dim=-1)
         proj_a = torch.einsum("...kd,...md->...km", axes, a)
         proj_b = torch.einsum("...kd,...md->...km", axes, b)
-        gap = (proj_a.amin(-1) > proj_b.amax(-1)) | (proj_b.amin(-1) > proj_a.amax(-1))
-        separated |= gap.any(dim=-1)
+        gap = ((proj_a.amin(-1) > proj_b.amax(-1)) | (proj_b.amin(-1) > proj_a.amax(-1))).any(dim=-1)
+        separated = gap if separated is None else separated | gap
     return ~separated
 
 

@@ -15,7 +15,6 @@
 from __future__ import annotations
 
 import math
-from functools import cached_property
 
 import torch
 from torch import nn
@@ -214,65 +213,78 @@ def project_points(
 
 
 class FeatureMaps:
-    """FPN levels of every camera as one table of channels-last rows, split into channel groups, for
-    bilinear sampling by gathering.
+    """FPN levels of every camera as one table of channels-last rows, for bilinear sampling by gathering.
 
     A keypoint lands in one or two of the six cameras, so sampling only the visible (camera, point)
     pairs, as weighted sums of rows (`embedding_bag` with per-sample weights: gather, weight and reduce in
     one kernel), is what makes the aggregation cheap on a CPU. The bilinear weights are those of
-    `grid_sample(mode="bilinear", padding_mode="zeros", align_corners=False)`. `table` (built on first use)
-    splits the rows into the channel groups the deformable aggregation weights separately.
+    `grid_sample(mode="bilinear", padding_mode="zeros", align_corners=False)`. `rows` (R, C) holds every
+    level's pixels, level after level, image after image, row after row; given, the maps are views of it.
     """
 
-    def __init__(self, maps: list[torch.Tensor], groups: int) -> None:
+    def __init__(self, maps: list[torch.Tensor], rows: torch.Tensor | None = None) -> None:
         self.maps = maps
-        self.groups = groups
         device = maps[0].device
         self.heights = torch.tensor([m.shape[-2] for m in maps], device=device)
         self.widths = torch.tensor([m.shape[-1] for m in maps], device=device)
         cells = torch.tensor([m.shape[0] * m.shape[-2] * m.shape[-1] for m in maps], device=device)
         self.offsets = torch.cumsum(cells, 0) - cells
+        if rows is None:
+            c = maps[0].shape[1]
+            rows = torch.cat([m.permute(0, 2, 3, 1).reshape(-1, c) for m in maps])
+        self.rows = rows
+        self._tables: dict[int, torch.Tensor] = {}
 
-    @cached_property
-    def table(self) -> torch.Tensor:
-        """Every level's pixels as rows split into channel groups: (groups, rows, C / groups)."""
-        c = self.maps[0].shape[1]
-        rows = [
-            m.permute(0, 2, 3, 1).reshape(-1, self.groups, c // self.groups).transpose(0, 1)
-            for m in self.maps
-        ]
-        return torch.cat(rows, dim=1)
+    def with_rows(self, rows: torch.Tensor) -> FeatureMaps:
+        """The same levels with the pixels of rows (R, C), the maps views of it (channels-last)."""
+        maps = []
+        for fmap, start in zip(self.maps, self.offsets.tolist(), strict=True):
+            n, _, h, w = fmap.shape
+            maps.append(rows[start : start + n * h * w].view(n, h, w, -1).permute(0, 3, 1, 2))
+        return FeatureMaps(maps, rows)
+
+    def add_rows(self, index: torch.Tensor, values: torch.Tensor, inplace: bool = False) -> FeatureMaps:
+        """The maps with values (E, C) added to rows index (E,). With `inplace` (no autograd) the addition
+        goes into these rows, without a copy of the table; only the returned maps are then current."""
+        if not inplace:
+            return self.with_rows(self.rows.index_add(0, index, values))
+        self.rows.index_add_(0, index, values)
+        self._tables.clear()
+        return self.with_rows(self.rows)
+
+    def table(self, groups: int) -> torch.Tensor:
+        """The rows split into channel groups, (groups, R, C / groups), one contiguous table per group
+        (built on first use): the deformable aggregation weights each group separately."""
+        if groups not in self._tables:
+            r, c = self.rows.shape
+            self._tables[groups] = self.rows.view(r, groups, c // groups).transpose(0, 1).contiguous()
+        return self._tables[groups]
 
     def corners(self, image: torch.Tensor, grid: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Table rows (V, L, 4) and bilinear weights (V, L, 4) on every level of grid_sample coordinates
         grid (V, 2) in images image (V,); corners outside the image get weight 0.
 
-        Corners in the order (x0, y0), (x1, y0), (x0, y1), (x1, y1). Worked out per axis, both
-        neighbours at once, and combined only at the end: the (V, L, 4) tensors are the costly part.
+        Corners in the order (x0, y0), (x1, y0), (x0, y1), (x1, y1). Worked out per axis on (V, L)
+        tensors and combined only at the end: the (V, L, 4) tensors are the costly part.
         """
-        size = torch.stack([self.widths, self.heights], dim=-1)  # (L, 2): x, y
-        xy = (grid[:, None] + 1) * (size / 2) - 0.5  # (V, L, 2) pixel coordinates
-        low = torch.floor(xy)
-        frac = xy - low
-        near = torch.stack([low, low + 1], dim=-1)  # (V, L, axis, neighbour)
-        inside = (near >= 0) & (near < size[:, :, None])
-        weight = torch.stack([1 - frac, frac], dim=-1) * inside
-        pixel = torch.minimum(near.clamp_min(0), size[:, :, None] - 1).long()
+        wx0, wx1, px0, px1 = _axis_neighbours(grid[:, 0], self.widths)
+        wy0, wy1, py0, py1 = _axis_neighbours(grid[:, 1], self.heights)
         first = self.offsets + image[:, None] * (self.heights * self.widths)  # (V, L) first row of the image
-        rows = first[..., None] + pixel[..., 1, :] * self.widths[:, None]  # (V, L, y neighbour)
-        index = rows[..., :, None] + pixel[..., 0, None, :]
-        bilinear = weight[..., 1, :, None] * weight[..., 0, None, :]
-        return index.flatten(-2), bilinear.flatten(-2)
+        row0, row1 = first + py0 * self.widths, first + py1 * self.widths
+        index = torch.stack([row0 + px0, row0 + px1, row1 + px0, row1 + px1], dim=-1)
+        bilinear = torch.stack([wy0 * wx0, wy0 * wx1, wy1 * wx0, wy1 * wx1], dim=-1)
+        return index, bilinear
 
     def weighted_rows(
         self, index: torch.Tensor, weights: torch.Tensor, offsets: torch.Tensor | None
     ) -> torch.Tensor:
         """Sums of table rows index (E,) or (V, R) weighted per group by weights (groups, E) or
         (groups, V, R); bags start at `offsets` (1-D index) or are the rows (2-D index). Returns (bags, C)."""
+        table = self.table(len(weights))
         return torch.cat(
             [
-                F.embedding_bag(index, self.table[g], offsets, mode="sum", per_sample_weights=weights[g])
-                for g in range(self.groups)
+                F.embedding_bag(index, group, offsets, mode="sum", per_sample_weights=w)
+                for group, w in zip(table, weights, strict=True)
             ],
             dim=1,
         )
@@ -281,10 +293,28 @@ class FeatureMaps:
         """Features (V, L, C) on every level at grid_sample coordinates grid (V, 2) in images image (V,)."""
         index, weight = self.corners(image, grid)
         v, lv = index.shape[:2]
-        out = self.weighted_rows(
-            index.view(v * lv, 4), weight.view(1, v * lv, 4).expand(self.groups, -1, -1), None
-        )
-        return out.view(v, lv, -1)
+        out = self.weighted_rows(index.view(v * lv, 4), weight.view(1, v * lv, 4), None)
+        return out.view(v, lv, self.rows.shape[1])
+
+
+def _axis_neighbours(
+    coord: torch.Tensor, size: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Along one axis, grid_sample coordinates coord (V,) on levels of size (L,) pixels: the weights of the
+    lower and upper neighbouring pixel (0 outside the image) and their indices clamped into it, (V, L)."""
+    x = (coord[:, None] + 1) * (size / 2) - 0.5
+    low = torch.floor(x)
+    frac = x - low
+    last = size - 1
+    w_low = (1 - frac) * ((low >= 0) & (low <= last))
+    w_high = frac * ((low >= -1) & (low < last))
+    pixel = low.long()
+    return (
+        w_low,
+        w_high,
+        torch.minimum(pixel.clamp_min(0), last),
+        torch.minimum((pixel + 1).clamp_min(0), last),
+    )
 
 
 class DeformableAggregation(nn.Module):
@@ -310,23 +340,26 @@ class DeformableAggregation(nn.Module):
         projection: torch.Tensor,
         image_wh: tuple[int, int],
     ) -> torch.Tensor:
-        """feat/embed (B, N, C); keypoints (B, N, K, 3) in the ego frame; features in `groups` groups."""
-        assert features.groups == self.groups
+        """feat/embed (B, N, C); keypoints (B, N, K, 3) in the ego frame."""
         b, n, k, _ = keypoints.shape
         m, lv, g = self.num_cams, self.num_levels, self.groups
         c = feat.shape[-1]
         # Softmax over camera x keypoint x level for each group; levels innermost, so that the weights of
         # one visible (camera, keypoint) pair are contiguous.
-        weights = self.weights(feat + embed).view(b, n, g, m * k * lv).softmax(dim=-1).view(b, n, g, m, k, lv)
+        weights = self.weights(feat + embed).view(b * n, g, m * k * lv).softmax(dim=-1)
         grid, visible = project_points(keypoints, projection, image_wh)
         # Ordered by instance, so that each instance's samples form one bag.
         bi, ni, mi, ki = visible.permute(0, 2, 1, 3).nonzero(as_tuple=True)
-        points, image = grid[bi, mi, ni, ki], bi * m + mi
-        index, bilinear = features.corners(image, points)
+        index, bilinear = features.corners(bi * m + mi, grid[bi, mi, ni, ki])
+        instance = bi * n + ni
+        v = len(instance)
+        # Each visible pair's level weights, a row of weights.view(-1, L), for every group: (G, V, L).
+        groups = torch.arange(g, device=feat.device)[:, None]
+        rows = (instance * g + groups) * (m * k) + mi * k + ki
+        pair_weights = weights.view(-1, lv).index_select(0, rows.flatten()).view(g, v, lv)
         # (G, V, L, 4), group-major: one contiguous weight vector per group.
-        sample_weights = weights.permute(2, 0, 1, 3, 4, 5)[:, bi, ni, mi, ki, :, None] * bilinear
-        sample_weights = sample_weights.view(g, -1)
-        per_instance = torch.bincount(bi * n + ni, minlength=b * n) * (lv * 4)
+        sample_weights = (pair_weights[..., None] * bilinear).view(g, v * lv * 4)
+        per_instance = torch.bincount(instance, minlength=b * n) * (lv * 4)
         offsets = torch.cumsum(per_instance, 0) - per_instance
         out = features.weighted_rows(index.flatten(), sample_weights, offsets)
         return feat + self.out(out.view(b, n, c))

@@ -32,7 +32,7 @@ def test_resnet_and_fpn_levels(depth, channels):
     assert [f.shape[1] for f in feats] == list(channels)
     assert [f.shape[-2:] for f in feats] == [(16, 24), (8, 12), (4, 6), (2, 3)]  # strides 4, 8, 16, 32
     for separable in (False, True):
-        levels = FPN(backbone.out_channels, 16, separable)(feats)
+        levels = FPN(backbone.out_channels, 16, separable)(feats).maps
         assert [tuple(f.shape) for f in levels] == [(2, 16, 64 // s, 96 // s) for s in (4, 8, 16, 32)]
     depth_maps = DepthHead(16, 3)(levels, torch.tensor([100.0, 200.0]))
     assert [tuple(d.shape) for d in depth_maps] == [(2, 16, 24), (2, 8, 12), (2, 4, 6)]
@@ -49,10 +49,12 @@ def test_radar_encoder_and_fusion_shapes(cfg):
     assert torch.all(feat[1, -10:] == 0)
     maps = [torch.randn(12, 32, -(-64 // s), -(-176 // s)) for s in (4, 8, 16, 32)]
     fusion = FrustumFusion(32, 4, 6, 4, 2)
-    fused, enriched = fusion(feat, inputs.radar[..., :3], mask, maps, inputs.projection, inputs.image_wh)
+    fused, enriched = fusion(
+        feat, inputs.radar[..., :3], mask, FeatureMaps(maps), inputs.projection, inputs.image_wh
+    )
     assert fused.shape == feat.shape
-    assert [e.shape for e in enriched] == [m.shape for m in maps]
-    assert any((e != m).any() for e, m in zip(enriched, maps, strict=True))  # radar reached the images
+    assert [e.shape for e in enriched.maps] == [m.shape for m in maps]
+    assert any((e != m).any() for e, m in zip(enriched.maps, maps, strict=True))  # radar reached the images
 
 
 def test_padding_points_do_not_change_the_result(cfg):
@@ -246,7 +248,7 @@ def test_folding_batchnorm_keeps_the_outputs():
         model.image_encoder.fold_batchnorm()
         after = model.image_encoder(images)
     assert not any(isinstance(m, torch.nn.BatchNorm2d) for m in model.modules())
-    for a, b in zip(before, after, strict=True):
+    for a, b in zip(before.maps, after.maps, strict=True):
         torch.testing.assert_close(a, b, atol=1e-4, rtol=1e-4)
 
 
@@ -303,9 +305,10 @@ def reference_add_upsampled(fine, coarse):
 def test_fpn_upsampling_matches_interpolate(shape):
     fine = torch.randn(shape).contiguous(memory_format=torch.channels_last)
     coarse = torch.randn(2, 4, 3, 5).contiguous(memory_format=torch.channels_last)
-    torch.testing.assert_close(
-        add_upsampled(fine, coarse), reference_add_upsampled(fine, coarse), atol=0, rtol=0
-    )
+    want = reference_add_upsampled(fine, coarse)
+    got = add_upsampled(fine, coarse)
+    assert got is fine  # added in place
+    torch.testing.assert_close(got, want, atol=0, rtol=0)
 
 
 @pytest.mark.parametrize("radar", [True, False])
@@ -348,3 +351,35 @@ def test_inference_matches_the_straightforward_reference(radar, monkeypatch):
         # The untrained forecast layers amplify a one-ulp change of a radar distance about a hundredfold.
         torch.testing.assert_close(got.motion.motion_reg, want.motion.motion_reg, atol=1e-4, rtol=1e-5)
         torch.testing.assert_close(got.motion.motion_cls, want.motion.motion_cls, atol=1e-5, rtol=1e-6)
+
+
+@pytest.mark.parametrize(("radar", "separable"), [(True, True), (False, True), (True, False)])
+def test_inference_fast_paths_equal_the_autograd_path(radar, separable):
+    """Without autograd the FPN writes its pointwise convolutions straight into the sampling table and the
+    frustum fusion splats into it in place: bit for bit the outputs of the path autograd takes."""
+    cfg = dataclasses.replace(tiny_config(radar), fpn_separable=separable)
+    torch.manual_seed(0)
+    model = SparcAdModel(cfg).eval()
+    inputs = synthetic_inputs(cfg, batch=2)
+    with torch.inference_mode():
+        fast = model(inputs)
+    model.reset_memory()
+    slow = model(inputs)
+    for got, want in ((fast.det, slow.det), (fast.map, slow.map)):
+        for a, b in zip(got.anchors + got.logits, want.anchors + want.logits, strict=True):
+            assert torch.equal(a, b)
+    for name in ("motion_cls", "motion_reg", "plan_cls", "plan_reg"):
+        assert torch.equal(getattr(fast.motion, name), getattr(slow.motion, name))
+
+
+def test_images_are_normalised_as_floats():
+    cfg = tiny_config(False)
+    obs = synthetic_observation(cfg)
+    images = observation_to_inputs(obs, cfg, np.eye(4), False, 0.0).images[0]
+    mean = torch.tensor([123.675, 116.28, 103.53])[:, None, None]
+    std = torch.tensor([58.395, 57.12, 57.375])[:, None, None]
+    want = (torch.from_numpy(obs.images).permute(0, 3, 1, 2).float() - mean) / std
+    assert images.dtype == torch.float32
+    assert torch.equal(images, want)
+    as_floats = dataclasses.replace(obs, images=obs.images.astype(np.float64))
+    assert torch.equal(observation_to_inputs(as_floats, cfg, np.eye(4), False, 0.0).images[0], want)

@@ -14,6 +14,7 @@ from torch.nn import functional as F
 from agent.sparcad.anchors import default_anchors
 from agent.sparcad.det_head import DetectionHead
 from agent.sparcad.fusion import add_splat
+from agent.sparcad.motion import box_corners, boxes_overlap
 from agent.sparcad.ops import (
     Attention,
     DeformableAggregation,
@@ -136,11 +137,10 @@ def test_feature_sampling_matches_grid_sample():
     maps = [torch.randn(3, 8, 5, 9), torch.randn(3, 8, 3, 4)]
     grid = torch.rand(20, 2) * 2.4 - 1.2  # some outside the image: zero padding
     image = torch.randint(0, 3, (20,))
-    for groups in (1, 2):
-        sampled = FeatureMaps(maps, groups).sample(image, grid)
-        for level, fmap in enumerate(maps):
-            want = F.grid_sample(fmap[image], grid[:, None, None], align_corners=False)[:, :, 0, 0]
-            torch.testing.assert_close(sampled[:, level], want)
+    sampled = FeatureMaps(maps).sample(image, grid)
+    for level, fmap in enumerate(maps):
+        want = F.grid_sample(fmap[image], grid[:, None, None], align_corners=False)[:, :, 0, 0]
+        torch.testing.assert_close(sampled[:, level], want)
 
 
 def reference_deformable(op, feat, embed, keypoints, maps, projection, image_wh):
@@ -168,7 +168,7 @@ def test_deformable_aggregation_matches_grid_sample_reference():
     op = DeformableAggregation(16, 4, 6, 4, 5)
     feat, embed = torch.randn(2, 9, 16), torch.randn(2, 9, 16)
     keypoints = torch.randn(2, 9, 5, 3) * torch.tensor([15.0, 15.0, 1.0])
-    got = op(feat, embed, keypoints, FeatureMaps(maps, 4), projection, (w, h))
+    got = op(feat, embed, keypoints, FeatureMaps(maps), projection, (w, h))
     want = reference_deformable(op, feat, embed, keypoints, maps, projection, (w, h))
     torch.testing.assert_close(got, want, atol=1e-5, rtol=1e-4)
 
@@ -187,11 +187,11 @@ def test_projection_visibility():
 
 def test_splat_adds_the_mean_of_what_reaches_each_cell():
     base = [torch.randn(2, 3, 6, 8), torch.randn(2, 3, 3, 4)]
-    features = FeatureMaps(base, 1)
+    features = FeatureMaps(base)
     grid = torch.rand(30, 2) * 1.8 - 0.9
     image = torch.randint(0, 2, (30,))
-    ones = add_splat(features, torch.ones(30, 2, 3), image, grid)
-    twos = add_splat(features, torch.full((30, 2, 3), 2.0), image, grid)
+    ones = add_splat(features, torch.ones(30, 2, 3), image, grid).maps
+    twos = add_splat(features, torch.full((30, 2, 3), 2.0), image, grid).maps
     for level in range(2):
         added = ones[level] - base[level]
         reached = added.abs() > 1e-6
@@ -237,3 +237,59 @@ def test_box_radar_distance_is_the_vector_norm():
     radar_xyz = torch.randn(2, 13, 3) * 30
     want = torch.linalg.vector_norm(anchor[:, :, None, :3] - radar_xyz[:, None], dim=-1)
     torch.testing.assert_close(head.radar_distance(anchor, radar_xyz), want, atol=1e-5, rtol=1e-6)
+
+
+def test_splat_in_place_equals_the_copy():
+    base = [torch.randn(2, 3, 6, 8), torch.randn(2, 3, 3, 4)]
+    grid = torch.rand(30, 2) * 1.8 - 0.9
+    image = torch.randint(0, 2, (30,))
+    values = torch.randn(30, 2, 3)
+    copied = add_splat(FeatureMaps(base), values, image, grid)
+    features = FeatureMaps(base)
+    in_place = add_splat(features, values, image, grid, inplace=True)
+    assert in_place.rows is features.rows
+    for a, b in zip(in_place.maps, copied.maps, strict=True):
+        assert torch.equal(a, b)
+
+
+def reference_boxes_overlap(a, b):
+    """Separating axes on the broadcast pairs."""
+    a, b = torch.broadcast_tensors(a, b)
+    separated = torch.zeros(a.shape[:-2], dtype=torch.bool)
+    for poly in (a, b):
+        edges = torch.roll(poly, -1, dims=-2) - poly
+        axes = torch.stack([-edges[..., 1], edges[..., 0]], dim=-1)
+        proj_a = torch.einsum("...kd,...md->...km", axes, a)
+        proj_b = torch.einsum("...kd,...md->...km", axes, b)
+        separated |= ((proj_a.amin(-1) > proj_b.amax(-1)) | (proj_b.amin(-1) > proj_a.amax(-1))).any(-1)
+    return ~separated
+
+
+def test_boxes_overlap_matches_the_broadcast_pairs():
+    torch.manual_seed(6)
+    ego = box_corners(
+        torch.randn(3, 1, 5, 2) * 4,
+        torch.randn(3, 1, 5),
+        torch.full((3, 1, 5), 5.0),
+        torch.full((3, 1, 5), 2.0),
+    )
+    agents = box_corners(
+        torch.randn(1, 7, 5, 2) * 4, torch.randn(1, 7, 5), torch.rand(1, 7, 5) * 5, torch.rand(1, 7, 5) * 2
+    )
+    got = boxes_overlap(ego, agents)
+    want = reference_boxes_overlap(ego, agents)
+    assert got.shape == (3, 7, 5) and got.any() and not got.all()
+    assert torch.equal(got, want)
+
+
+def test_deformable_aggregation_without_visible_keypoints_adds_the_output_bias():
+    intrinsics, cam2ego = camera_geometry(32, 64)
+    k4 = np.tile(np.eye(4), (6, 1, 1))
+    k4[:, :3, :3] = intrinsics
+    projection = torch.tensor(k4 @ np.linalg.inv(cam2ego)).float()[None]
+    maps = [torch.randn(6, 16, 32 // s, 64 // s) for s in (4, 8, 16, 32)]
+    op = DeformableAggregation(16, 4, 6, 4, 5)
+    feat, embed = torch.randn(1, 3, 16), torch.randn(1, 3, 16)
+    overhead = torch.tensor([0.0, 0.0, 100.0]).expand(1, 3, 5, 3)  # straight up: no camera sees it
+    got = op(feat, embed, overhead, FeatureMaps(maps), projection, (64, 32))
+    torch.testing.assert_close(got, feat + op.out.bias)
