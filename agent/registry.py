@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import hashlib
 import importlib
+from pathlib import Path
 
 from agent.base import Agent
 
@@ -11,6 +13,21 @@ BUILTIN = ("expert", "stop", "constant-velocity", "sparcad", "camera-only")
 
 class AgentError(ValueError):
     """An agent that cannot be created; the message is one line."""
+
+
+def checkpoint_sha256(name: str, checkpoint: str | None) -> str | None:
+    """The sha256 of the checkpoint file agent `name` loads (for `sparcad` and `camera-only` without
+    one, the shipped file), or None where it loads none: with the name, what decides how an agent drives."""
+    if checkpoint is None and name in ("sparcad", "camera-only"):
+        from agent.sparcad.agent import SHIPPED_CHECKPOINTS
+
+        checkpoint = str(SHIPPED_CHECKPOINTS[name])
+    if checkpoint is None:
+        return None
+    try:
+        return hashlib.sha256(Path(checkpoint).read_bytes()).hexdigest()
+    except OSError as exc:
+        raise AgentError(f"--checkpoint {checkpoint}: cannot be read ({exc.strerror})") from None
 
 
 def make_agent(name: str, checkpoint: str | None = None, threads: int | None = None) -> Agent:

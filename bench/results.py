@@ -223,10 +223,12 @@ def main(argv: list[str] | None = None) -> None:
         for run in runs:
             if run.checkpoint is not None and args.learned_suites and suite not in args.learned_suites:
                 continue
-            out = args.out / suite / run.agent
+            checkpoint = file_hash(run.checkpoint) if run.checkpoint else "-"
+            # One directory per checkpoint: drive refuses to resume a directory another one drove.
+            out = args.out / suite / (run.agent if run.checkpoint is None else f"{run.agent}_{checkpoint}")
             drive(run, suite, out, args.workers, args.threads, routes)
             row = closed_loop_row(out, spec, weathers)
-            row["checkpoint"] = file_hash(run.checkpoint) if run.checkpoint else "-"
+            row["checkpoint"] = checkpoint
             rows[run.label] = row
         results["closed_loop"][label] = rows
     if args.data is not None:

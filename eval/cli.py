@@ -9,8 +9,9 @@ import sys
 from collections.abc import Iterable, Sequence
 from pathlib import Path
 
-from agent.registry import AgentError, make_agent
+from agent.registry import AgentError, checkpoint_sha256, make_agent
 from eval.executors import EXECUTORS, Executor, ExecutorError
+from eval.results import DRIVE_FILE, RunDirError, claim_run_dir
 from eval.sweep import TABLE_FORMATS, SweepError
 from scenarios.schema import ScenarioFileError, SuiteSpec, load_suite
 from scenarios.sweep import SweepSpec, load_sweep
@@ -95,6 +96,15 @@ def cmd_drive(args: argparse.Namespace) -> int:
     executor = _executor(args)
     factory = functools.partial(make_agent, args.agent, args.checkpoint, args.threads)
     seed = suite.seed if args.seed is None else args.seed
+    claim_run_dir(
+        Path(args.out),
+        DRIVE_FILE,
+        {
+            "agent": args.agent,
+            "checkpoint_sha256": checkpoint_sha256(args.agent, args.checkpoint),
+            "seed": seed,
+        },
+    )
     jobs = [
         RouteJob(
             index=i,
@@ -393,7 +403,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         return EXIT_BAD_INPUT
     try:
         return int(args.func(args))
-    except (UsageError, ScenarioFileError, AgentError, ExecutorError, SweepError) as error:
+    except (UsageError, ScenarioFileError, AgentError, ExecutorError, SweepError, RunDirError) as error:
         print(f"sparc-sim: error: {error}", file=sys.stderr)
         return EXIT_BAD_INPUT
 

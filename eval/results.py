@@ -52,6 +52,7 @@ METRIC_FILE = "metric_info.json"
 RESULTS_FILE = "results.json"
 MERGED_FILE = "merged.json"
 SUMMARY_FILE = "summary.md"
+DRIVE_FILE = "drive.json"
 JSON_INDENT = 4
 
 # statistics_manager.py: entry statuses and whether each is eligible.
@@ -77,6 +78,31 @@ def atomic_write_json(path: Path, data: Any) -> None:
         handle.write("\n")
 
     _atomic_write(path, write)
+
+
+class RunDirError(ValueError):
+    """A run directory that holds another run's records; one line naming the directory and what differs."""
+
+
+def claim_run_dir(run_dir: Path, plan_file: str, plan: Mapping[str, Any]) -> None:
+    """Write `plan` (what decides the run's records: agent, checkpoint, routes, seed) to run_dir/plan_file,
+    or check that the plan already there is this one, so resuming never mixes the records of two runs."""
+    path = Path(run_dir) / plan_file
+    if path.exists():
+        try:
+            existing = json.loads(path.read_text(encoding="utf-8"))
+        except (OSError, ValueError) as error:
+            raise RunDirError(
+                f"--out {run_dir}: {plan_file} is unreadable ({error}); use a new directory"
+            ) from None
+        differ = sorted(k for k in set(existing) | set(plan) if existing.get(k) != plan.get(k))
+        if differ:
+            raise RunDirError(
+                f"--out {run_dir}: holds another run (its {plan_file} differs in {', '.join(differ)}); "
+                "use a new directory"
+            )
+        return
+    atomic_write_json(path, dict(plan))
 
 
 def _atomic_write(path: Path, write: Callable[[TextIO], object]) -> None:

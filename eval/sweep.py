@@ -19,7 +19,6 @@ from __future__ import annotations
 import csv
 import functools
 import io
-import json
 import logging
 import math
 import os
@@ -31,10 +30,10 @@ from typing import Any
 
 import numpy as np
 
-from agent.registry import make_agent
+from agent.registry import checkpoint_sha256, make_agent
 from eval.executors import Executor
 from eval.infractions import Infraction
-from eval.results import SUMMARY_FILE, atomic_write_json, atomic_write_text, format_summary
+from eval.results import SUMMARY_FILE, atomic_write_text, claim_run_dir, format_summary
 from eval.runner import RouteJob, RouteOutcome, run_suite
 from eval.scoring import NOT_RUN, SuiteSummary, is_success
 from scenarios.sweep import Axis, SweepSpec, weather_label
@@ -474,31 +473,11 @@ def sweep_jobs(
 
 
 def sweep_plan(spec: SweepSpec, agent: str, checkpoint: str | None) -> dict[str, Any]:
-    """What decides a sweep's records: everything but the wall budget, with the agent that drives."""
+    """What decides a sweep's records: everything but the wall budget, with the agent that drives and
+    the checkpoint's content."""
     plan = spec.model_dump(mode="json", exclude={"wall_budget"})
-    plan.update(agent=agent, checkpoint=checkpoint)
+    plan.update(agent=agent, checkpoint=checkpoint, checkpoint_sha256=checkpoint_sha256(agent, checkpoint))
     return plan
-
-
-def claim_run_dir(run_dir: Path, plan: Mapping[str, Any]) -> None:
-    """Write sweep.json into run_dir, or check that the sweep already there is this one, so
-    resuming never mixes records of two sweeps."""
-    path = Path(run_dir) / PLAN_FILE
-    if path.exists():
-        try:
-            existing = json.loads(path.read_text(encoding="utf-8"))
-        except (OSError, ValueError) as error:
-            raise SweepError(
-                f"--out {run_dir}: {PLAN_FILE} is unreadable ({error}); use a new directory"
-            ) from None
-        differ = sorted(k for k in set(existing) | set(plan) if existing.get(k) != plan.get(k))
-        if differ:
-            raise SweepError(
-                f"--out {run_dir}: holds another sweep (its {PLAN_FILE} differs in {', '.join(differ)}); "
-                "use a new directory"
-            )
-        return
-    atomic_write_json(path, dict(plan))
 
 
 def run_sweep(
@@ -519,7 +498,7 @@ def run_sweep(
     checkpoint = checkpoint if checkpoint is not None else spec.checkpoint
     table_format = resolve_table_format(table_format)
     run_dir.mkdir(parents=True, exist_ok=True)
-    claim_run_dir(run_dir, sweep_plan(spec, agent, checkpoint))
+    claim_run_dir(run_dir, PLAN_FILE, sweep_plan(spec, agent, checkpoint))
     jobs = sweep_jobs(spec, run_dir, functools.partial(make_agent, agent, checkpoint), record_dir)
     run = run_suite(jobs, run_dir, executor, progress)
     rows = sweep_rows(spec, jobs, run.records)

@@ -56,6 +56,18 @@ def test_an_interrupted_run_resumes_to_the_same_results(expert_smoke, tmp_path):
     assert results_without_wall_clock(tmp_path) == results_without_wall_clock(expert_smoke)
 
 
+def test_a_run_directory_resumes_only_the_same_agent_and_seed(expert_smoke, tmp_path, capsys):
+    routes = ["--routes", "smoke_cut_in", "--out", str(tmp_path)]
+    assert main(["drive", "--agent", "stop", *SMOKE, *routes]) == 0
+    record = tmp_path / "records" / "RouteScenario_smoke_cut_in_rep0.json"
+    written = record.read_bytes()
+    assert main(["drive", "--agent", "expert", *SMOKE, *routes]) == 2
+    assert "holds another run (its drive.json differs in agent)" in capsys.readouterr().err
+    assert main(["drive", "--agent", "stop", *SMOKE, *routes, "--seed", "11"]) == 2
+    assert "differs in seed" in capsys.readouterr().err
+    assert record.read_bytes() == written
+
+
 def test_stop_agent_scores_near_zero_and_fail_under_exits_3(tmp_path, capsys):
     code = main(["drive", "--agent", "stop", *SMOKE, "--out", str(tmp_path), "--fail-under-ds", "50"])
     assert code == 3

@@ -139,7 +139,7 @@ def test_a_sweep_killed_with_sigkill_resumes_to_the_uninterrupted_result(referen
 def test_a_resumed_directory_must_hold_the_same_sweep(reference, tiny, capsys):
     run, _ = reference
     assert main(["sweep", str(tiny), "--out", str(run), "--agent", "stop"]) == 2
-    assert "holds another sweep (its sweep.json differs in agent)" in capsys.readouterr().err
+    assert "holds another run (its sweep.json differs in agent)" in capsys.readouterr().err
 
 
 def test_failing_routes_become_failed_records_and_the_others_stay_intact(reference, tmp_path):
