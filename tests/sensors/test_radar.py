@@ -7,6 +7,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from sensor_helpers import car, make_world
 
+from sensors import radar
 from sensors.ground import build_ground
 from sensors.radar import RADAR_FIELDS, RadarModel, ego_pose_at
 from sensors.rig import Rig
@@ -142,3 +143,66 @@ def test_sweeps_accumulate_into_the_current_ego_frame(road):
     assert np.all(np.abs(hits[:, 0] - 25.0) < 3.5)
     model.reset()
     assert len(model.observe(world.ego, world.actors, 5.0, ground, 0.0, rng).points) > 0
+
+
+def test_occlusion_index_hides_exactly_what_testing_every_footprint_hides():
+    rng = np.random.default_rng(5)
+    sensor = np.array([1.0, -2.0, 0.5, 0.7, 0.0, 0.0])
+    beams = np.array([[200.0, math.radians(60.0), 0.1, 0.001, 0.1, 0.4, 3.0, 0.1]])
+    counts = np.zeros(2, np.int64)  # points considered, hidden
+    for _ in range(12):
+        n = 30
+        ang, dist = rng.uniform(-np.pi, np.pi, n), rng.uniform(5.0, 60.0, n)
+        half = np.column_stack([rng.uniform(0.2, 3.0, n), rng.uniform(0.2, 1.2, n)])
+        # a small footprint whose bounding circle may hold the sensor
+        dist[0], half[0] = rng.uniform(0.6, 1.5), rng.uniform(0.3, 0.6, 2)
+        boxes = np.column_stack(
+            [
+                sensor[0] + dist * np.cos(ang),
+                sensor[1] + dist * np.sin(ang),
+                rng.uniform(-np.pi, np.pi, n),
+                half,
+            ]
+        )
+        cs = np.column_stack([np.cos(boxes[:, 2]), np.sin(boxes[:, 2])])
+        off = boxes[:, :2] - sensor[:2]
+        c, s = math.cos(sensor[3]), math.sin(sensor[3])
+        geo = np.zeros((n, 7))
+        geo[:, radar.G_OX], geo[:, radar.G_OY] = off[:, 0], off[:, 1]
+        geo[:, radar.G_RANGE] = np.hypot(off[:, 0], off[:, 1])
+        geo[:, radar.G_AZ] = np.arctan2(-s * off[:, 0] + c * off[:, 1], c * off[:, 0] + s * off[:, 1])
+        geo[:, radar.G_RADIUS] = np.hypot(boxes[:, 3], boxes[:, 4])
+        geo[:, radar.G_NEAR] = geo[:, radar.G_RANGE] - geo[:, radar.G_RADIUS]
+        geo[:, radar.G_INNER] = np.minimum(boxes[:, 3], boxes[:, 4])
+        index = radar._occlusion_index(geo)
+        # random points, and points on the rays through footprint corners, where the tests are tight
+        local = np.array([[1.0, 1.0], [1.0, -1.0], [-1.0, 1.0], [-1.0, -1.0]]) * boxes[:, None, 3:5]
+        c_, s_ = cs[:, None, 0], cs[:, None, 1]
+        corners = boxes[:, None, :2] + np.stack(
+            [c_ * local[..., 0] - s_ * local[..., 1], s_ * local[..., 0] + c_ * local[..., 1]], -1
+        )
+        along = corners.reshape(-1, 2) - sensor[:2]
+        points = np.concatenate(
+            [
+                sensor[:2] + rng.uniform(-150.0, 150.0, (400, 2)),
+                sensor[:2] + along * rng.choice([1.0, 1.0 + 1e-9, 1.5, 3.0], (len(along), 1)),
+            ]
+        )
+        for skip in (-1, 4):
+            out = np.empty((len(points), 3))
+            radar._sight(points, len(points), sensor, beams, boxes, cs, geo, index, skip, True, out)
+            every = [
+                any(
+                    radar._crosses(
+                        *sensor[:2], *q, boxes[b, 0], boxes[b, 1], cs[b, 0], cs[b, 1], *boxes[b, 3:5]
+                    )
+                    for b in range(n)
+                    if b != skip
+                )
+                for q in points
+            ]
+            considered = out[:, 2] != radar.SIGHT_NONE
+            hidden = out[:, 2] == radar.SIGHT_HIDDEN
+            np.testing.assert_array_equal(hidden[considered], np.array(every)[considered])
+            counts += [considered.sum(), hidden.sum()]
+    assert counts[0] > 5000 and 0.2 * counts[0] < counts[1] < 0.8 * counts[0], counts
