@@ -12,14 +12,25 @@ All kernels are numba, single-threaded and deterministic to the bit.
 from __future__ import annotations
 
 import math
+import sys
 from dataclasses import dataclass
 
 import numba
 import numpy as np
 
-from sensors.ground import RES, TILE, TILE_SHIFT, WINDOW, TileCache
+from sensors.ground import (
+    GRAIN,
+    GRAIN_LEVELS,
+    GRAIN_SHIFT,
+    GRAIN_SIDE,
+    RES,
+    TILE,
+    TILE_SHIFT,
+    WINDOW,
+    TileCache,
+)
 from sensors.rig import Rig
-from sensors.shapes import BEACONS, EMISSIVE_AT_NIGHT, FIXED_COLOUR, N_ROLES, Parts, Role
+from sensors.shapes import BEACONS, EMISSIVE_AT_NIGHT, FIXED_TABLE, N_ROLES, Parts, Role
 from sensors.weather import SUN_DIR, Look
 from sim.types import EgoState
 
@@ -27,11 +38,12 @@ FOG_DQ = 0.5  # m per fog table entry
 FOG_N = 4096
 FAR = 5000.0
 MID_GREY = 0.5
-GRAIN_LEVELS = 4
 # int(x + offset) - offset is floor(x) for |x| < offset, without a call to floor
 FLOOR_OFFSET_INT = 1 << 24
 FLOOR_OFFSET = float(FLOOR_OFFSET_INT)
 FIXED_ONE = 4294967296.0
+LITTLE_ENDIAN = sys.byteorder == "little"
+SPARE_FRAMES = 3  # output buffer sets a renderer keeps for reuse
 
 
 @dataclass(frozen=True)
@@ -79,27 +91,149 @@ def _to_u8(x: float, contrast: float) -> np.uint8:
     return np.uint8(min(max(x, 0.0), 1.0) * 255.0 + 0.5)
 
 
-@numba.njit(cache=True, inline="always")
-def _store(rgb: np.ndarray, c: int, v: int, u: int, r: float, g: float, b: float, k: float) -> None:
-    r = r * (1.0 - k) + k * MID_GREY
-    g = g * (1.0 - k) + k * MID_GREY
-    b = b * (1.0 - k) + k * MID_GREY
-    rgb[c, v, u, 0] = np.uint8(min(max(r, 0.0), 1.0) * 255.0 + 0.5)
-    rgb[c, v, u, 1] = np.uint8(min(max(g, 0.0), 1.0) * 255.0 + 0.5)
-    rgb[c, v, u, 2] = np.uint8(min(max(b, 0.0), 1.0) * 255.0 + 0.5)
-
-
 @numba.njit(cache=True)
-def render_ground(
+def _face_buffers(n_boxes: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Room for the faces `_camera_faces` finds: face_id, face_n, face_uv, face_rows, face_plane."""
+    n_max = 6 * n_boxes
+    return (
+        np.empty(n_max, dtype=np.int64),
+        np.empty(n_max, dtype=np.int64),
+        np.empty((n_max, 10, 2)),
+        np.empty((n_max, 2), dtype=np.int64),
+        np.empty((n_max, 3)),
+    )
+
+
+@numba.njit(cache=True, error_model="numpy")
+def _camera_faces(
+    c: int,
+    h: int,
+    w: int,
+    world2cam: np.ndarray,
+    intr: np.ndarray,
+    near: float,
+    centre: np.ndarray,
+    yaw: np.ndarray,
+    half: np.ndarray,
+    face_id: np.ndarray,
+    face_n: np.ndarray,
+    face_uv: np.ndarray,
+    face_rows: np.ndarray,
+    face_plane: np.ndarray,
+) -> int:
+    """The box faces that camera c sees, in box then face order; returns their number F.
+
+    Per face: face_id box * 6 + face, face_n and face_uv (F, 10, 2) its polygon clipped at the near plane
+    in pixels, face_rows its first and last image row, face_plane (a, b, c) with 1/z = a u + b v + c.
+    """
+    fx, fy, cx, cy = intr[c, 0, 0], intr[c, 1, 1], intr[c, 0, 2], intr[c, 1, 2]
+    rot = world2cam[c, :, :3]
+    tr = world2cam[c, :, 3]
+    nl = math.sqrt(fx * fx + cx * cx)
+    nr = math.sqrt(fx * fx + (w - 1 - cx) ** 2)
+    nt = math.sqrt(fy * fy + cy * cy)
+    nb = math.sqrt(fy * fy + (h - 1 - cy) ** 2)
+    poly = np.empty((4, 3))
+    tmp = np.empty((10, 3))
+    axes = np.empty((3, 3))
+    n_faces = 0
+    for bi in range(yaw.shape[0]):
+        cwx, cwy, cwz = centre[bi, 0], centre[bi, 1], centre[bi, 2]
+        p0 = rot[0, 0] * cwx + rot[0, 1] * cwy + rot[0, 2] * cwz + tr[0]
+        p1 = rot[1, 0] * cwx + rot[1, 1] * cwy + rot[1, 2] * cwz + tr[1]
+        p2 = rot[2, 0] * cwx + rot[2, 1] * cwy + rot[2, 2] * cwz + tr[2]
+        hx, hy, hz = half[bi, 0], half[bi, 1], half[bi, 2]
+        radius = math.sqrt(hx * hx + hy * hy + hz * hz)
+        if p2 + radius < near:
+            continue
+        if (fx * p0 + cx * p2) / nl < -radius or (-fx * p0 + (w - 1 - cx) * p2) / nr < -radius:
+            continue
+        if (fy * p1 + cy * p2) / nt < -radius or (-fy * p1 + (h - 1 - cy) * p2) / nb < -radius:
+            continue
+        cs, sn = math.cos(yaw[bi]), math.sin(yaw[bi])
+        for k in range(3):
+            axes[0, k] = (rot[k, 0] * cs + rot[k, 1] * sn) * hx
+            axes[1, k] = (-rot[k, 0] * sn + rot[k, 1] * cs) * hy
+            axes[2, k] = rot[k, 2] * hz
+        for f in range(6):
+            ai = f // 2
+            sg = 1.0 if f % 2 == 0 else -1.0
+            bj = (ai + 1) % 3
+            ck = (ai + 2) % 3
+            fc0 = p0 + sg * axes[ai, 0]
+            fc1 = p1 + sg * axes[ai, 1]
+            fc2 = p2 + sg * axes[ai, 2]
+            n0, n1, n2 = sg * axes[ai, 0], sg * axes[ai, 1], sg * axes[ai, 2]
+            dpl = n0 * fc0 + n1 * fc1 + n2 * fc2
+            if dpl >= 0.0:
+                continue  # back face
+            # face corners, cyclic
+            for q in range(4):
+                s1 = 1.0 if q == 0 or q == 3 else -1.0
+                s2 = 1.0 if q < 2 else -1.0
+                poly[q, 0] = fc0 + s1 * axes[bj, 0] + s2 * axes[ck, 0]
+                poly[q, 1] = fc1 + s1 * axes[bj, 1] + s2 * axes[ck, 1]
+                poly[q, 2] = fc2 + s1 * axes[bj, 2] + s2 * axes[ck, 2]
+            # clip against z >= near
+            m = 0
+            for q in range(4):
+                q2 = (q + 1) % 4
+                za, zb = poly[q, 2], poly[q2, 2]
+                if za >= near:
+                    for k in range(3):
+                        tmp[m, k] = poly[q, k]
+                    m += 1
+                if (za >= near) != (zb >= near):
+                    s = (near - za) / (zb - za)
+                    for k in range(3):
+                        tmp[m, k] = poly[q, k] + s * (poly[q2, k] - poly[q, k])
+                    m += 1
+            if m < 3:
+                continue
+            vmin, vmax = 1e30, -1e30
+            for q in range(m):
+                face_uv[n_faces, q, 0] = fx * tmp[q, 0] / tmp[q, 2] + cx
+                face_uv[n_faces, q, 1] = fy * tmp[q, 1] / tmp[q, 2] + cy
+                vmin = min(vmin, face_uv[n_faces, q, 1])
+                vmax = max(vmax, face_uv[n_faces, q, 1])
+            r0 = max(0, int(math.ceil(vmin)))
+            r1 = min(h - 1, int(math.ceil(vmax)) - 1)
+            if r0 > r1:
+                continue
+            face_id[n_faces] = bi * 6 + f
+            face_n[n_faces] = m
+            face_rows[n_faces, 0], face_rows[n_faces, 1] = r0, r1
+            face_plane[n_faces, 0] = n0 / fx / dpl
+            face_plane[n_faces, 1] = n1 / fy / dpl
+            face_plane[n_faces, 2] = (n2 - n0 * cx / fx - n1 * cy / fy) / dpl
+            n_faces += 1
+    return n_faces
+
+
+@numba.njit(cache=True, inline="always")
+def _face_span(face_uv: np.ndarray, j: int, m: int, v: int, w: int) -> tuple[int, int]:
+    """First and last pixel of image row v inside face j's polygon face_uv[j, :m] (empty when the first
+    is larger)."""
+    xl, xr = 1e30, -1e30
+    for q in range(m):
+        q2 = (q + 1) % m
+        ya, yb = face_uv[j, q, 1], face_uv[j, q2, 1]
+        if (ya <= v < yb) or (yb <= v < ya):
+            x = face_uv[j, q, 0] + (v - ya) * (face_uv[j, q2, 0] - face_uv[j, q, 0]) / (yb - ya)
+            xl = min(xl, x)
+            xr = max(xr, x)
+    return max(0, int(math.ceil(xl))), min(w - 1, int(math.ceil(xr)) - 1)
+
+
+@numba.njit(cache=True, error_model="numpy")
+def render_cameras(
     rgb: np.ndarray,
     depth: np.ndarray,
+    ids: np.ndarray,
     ray_w: np.ndarray,
     pos_w: np.ndarray,
     headlight: np.ndarray,
-    pool0: np.ndarray,
-    pool1: np.ndarray,
-    pool2: np.ndarray,
-    pool3: np.ndarray,
+    pools: tuple[np.ndarray, ...],
     window: np.ndarray,
     tx0: int,
     ty0: int,
@@ -115,40 +249,101 @@ def render_ground(
     sky_z: np.ndarray,
     fog_lut: np.ndarray,
     fog_col: np.ndarray,
+    world2cam: np.ndarray,
+    intr: np.ndarray,
+    near: float,
+    centre: np.ndarray,
+    yaw: np.ndarray,
+    half: np.ndarray,
+    face_rgb: np.ndarray,
+    owner: np.ndarray,
 ) -> None:
-    """Sky and ground for every pixel of every camera.
+    """Sky, ground and boxes for every pixel of every camera, row by row: a row's buffers stay in cache
+    while its ground and then the faces crossing it are drawn (each pixel sees the faces in box then
+    face order, as if they were drawn one after the other).
 
     ray_w (C, 3, 3) maps (u, v, 1) to the world-frame ray with camera z = 1 (cameras have no roll, so its
     height and the ground depth are constant along an image row); pos_w (C, 3) camera centres;
-    headlight (C, H, W) ego headlight light on the ground (used when its gain is positive); pool0..3 the
-    tile pool at its four mip levels, chosen per row by the pixel's footprint on the ground.
-    params: ground_light, headlight_gain, lamp_gain, sheen, grain, contrast. By day every surface of a
-    row has one colour per grain level, looked up; at night light varies per pixel.
+    headlight (C, H, W) ego headlight light on the ground (used when its gain is positive); pools the
+    tile pool's shade indices at its four mip levels (slots, side * side), chosen per row by the pixel's
+    footprint on the ground. params: ground_light, headlight_gain, lamp_gain, sheen, grain, contrast.
+    By day every surface of a row has one colour per grain level, looked up; at night light varies per
+    pixel. Boxes: world2cam (C, 3, 4), intr (C, 3, 3), centre, yaw, half, face_rgb (B, 6, 3), owner (B,).
+
+    The per-row work is written out in the loop body or inlined (`inline="always"`): a call that takes
+    arrays, or a view, costs atomic reference count updates at each row.
     """
     n_cam, h, w = depth.shape
     n_surf = albedo.shape[0]
+    n_fog = fog_lut.shape[0]
     ground_light, head_gain, lamp_gain, sheen, grain, contrast = (
         params[0], params[1], params[2], params[3], params[4], params[5]
     )  # fmt: skip
     night = head_gain > 0.0 or lamp_gain > 0.0
+    keep = 1.0 - contrast
+    grey = contrast * MID_GREY
     inv_res = 1.0 / RES
     inv_coarse = 1.0 / coarse_res
     ch, cw = coarse.shape
+    co0, co1 = coarse_origin[0], coarse_origin[1]
     lh, lw = light.shape
-    n_fog = fog_lut.shape[0]
-    row_pal = np.empty((n_surf, GRAIN_LEVELS, 3), dtype=np.uint8)
-    row_col = np.empty((n_surf, 3))
-    row_cls = np.empty(w, dtype=np.int64)
-    row_gl = np.empty(w, dtype=np.int64)
-    grain_pattern = _grain_pattern()
+    ox, oy = light_origin[0], light_origin[1]
+    # dividing by a power of two and multiplying by its reciprocal round alike
+    light_pow2 = math.frexp(light_res)[0] == 0.5
+    inv_light = 1.0 / light_res
+    gmask = GRAIN_SIDE - 1
+    flat = rgb.reshape((n_cam, h, w * 3))
+    # per shade index: the grain's light factor, wet surface, albedo
+    n_shade = n_surf * GRAIN_LEVELS
+    shade_gain = np.empty(n_shade)
+    shade_wet = np.empty(n_shade, dtype=np.bool_)
+    shade_albedo = np.empty((n_shade, 3))
+    for sd in range(n_shade):
+        cls, gl = sd // GRAIN_LEVELS, sd % GRAIN_LEVELS
+        shade_gain[sd] = 1.0 + grain * (gl / (GRAIN_LEVELS - 1) - 0.5)
+        shade_wet[sd] = cls >= 3
+        for ch3 in range(3):
+            shade_albedo[sd, ch3] = albedo[cls, ch3]
+    # the day palette (also as words of three bytes), kept while rows share their fog step and sheen term
+    pal = np.empty(n_shade * 3, dtype=np.uint8)
+    pal32 = np.empty(n_shade, dtype=np.uint32)
+    packed = LITTLE_ENDIAN and w % 4 == 0
+    words = rgb.reshape(-1).view(np.uint32) if packed else np.empty(0, dtype=np.uint32)
+    pal_k, pal_fres = -1, 0.0
+    shade = np.empty(w, dtype=np.uint8)
+    texel = np.empty(w, dtype=np.int64)
+    lamp_i = np.empty(w, dtype=np.int64)
+    lamp_j = np.empty(w, dtype=np.int64)
+    lit_row = np.empty(w)
+    wet = np.empty(w, dtype=np.bool_)
+    base0 = np.empty(w)
+    base1 = np.empty(w)
+    base2 = np.empty(w)
+    face_id, face_n, face_uv, face_rows, face_plane = _face_buffers(yaw.shape[0])
+    # the last fog step each face was coloured for, and those colours
+    face_kk = np.empty(len(face_id), dtype=np.int64)
+    face_col = np.empty((len(face_id), 3), dtype=np.uint8)
+    active = np.empty(len(face_id), dtype=np.int64)
+    span_z = np.empty(w, dtype=np.float32)
+    span_hit = np.empty(w, dtype=np.bool_)
     for c in range(n_cam):
-        a = ray_w[c]
+        a00, a01, a02 = ray_w[c, 0, 0], ray_w[c, 0, 1], ray_w[c, 0, 2]
+        a10, a11, a12 = ray_w[c, 1, 0], ray_w[c, 1, 1], ray_w[c, 1, 2]
+        a21, a22 = ray_w[c, 2, 1], ray_w[c, 2, 2]
         px, py, pz = pos_w[c, 0], pos_w[c, 1], pos_w[c, 2]
+        foot = math.sqrt(a00 * a00 + a10 * a10)
+        n_faces = _camera_faces(
+            c, h, w, world2cam, intr, near, centre, yaw, half, face_id, face_n, face_uv, face_rows, face_plane
+        )
+        by_row = np.argsort(face_rows[:n_faces, 0], kind="mergesort")
+        face_kk[:n_faces] = -1
+        n_active = 0
+        nxt = 0
         for v in range(h):
-            dz = a[2, 1] * v + a[2, 2]
+            dz = a21 * v + a22
             # elevation of the row at the image centre column
-            dxc = a[0, 0] * (w / 2) + a[0, 1] * v + a[0, 2]
-            dyc = a[1, 0] * (w / 2) + a[1, 1] * v + a[1, 2]
+            dxc = a00 * (w / 2) + a01 * v + a02
+            dyc = a10 * (w / 2) + a11 * v + a12
             elev = dz / math.sqrt(dxc * dxc + dyc * dyc + dz * dz)
             t = FAR
             if dz < 0.0:
@@ -161,253 +356,248 @@ def render_ground(
                 cr, cg, cb = _to_u8(r, contrast), _to_u8(g, contrast), _to_u8(b, contrast)
                 for u in range(w):
                     depth[c, v, u] = np.inf
-                    rgb[c, v, u, 0] = cr
-                    rgb[c, v, u, 1] = cg
-                    rgb[c, v, u, 2] = cb
-                continue
-            k = int(t * (1.0 / FOG_DQ))
-            if k >= n_fog:
-                k = n_fog - 1
-            tr = fog_lut[k]
-            fres = 1.0 + elev
-            fres = sheen * fres * fres * fres * fres
-            for s in range(n_surf):
-                for ch3 in range(3):
-                    base = albedo[s, ch3]
-                    add = fres * sky_h[ch3] if s >= 3 else 0.0
-                    row_col[s, ch3] = base
-                    if not night:
-                        for gl in range(GRAIN_LEVELS):
-                            lit = ground_light * (1.0 + grain * (gl / (GRAIN_LEVELS - 1) - 0.5))
-                            val = (base * lit + add) * tr + fog_col[ch3] * (1 - tr)
-                            row_pal[s, gl, ch3] = _to_u8(val, contrast)
-            step = t * math.sqrt(a[0, 0] * a[0, 0] + a[1, 0] * a[1, 0]) * inv_res
-            level = 0
-            while level < 4 and step >= 2.0:
-                step *= 0.5
-                level += 1
-            pool = pool0
-            if level == 1:
-                pool = pool1
-            elif level == 2:
-                pool = pool2
-            elif level >= 3:
-                pool = pool3
-            shift = TILE_SHIFT - min(level, 3)
-            mask = (TILE >> min(level, 3)) - 1
-            lres = inv_res / (1 << min(level, 3))
-            gshift = 2 - min(level, 2)
-            wx0 = px + t * (a[0, 1] * v + a[0, 2])
-            wy0 = py + t * (a[1, 1] * v + a[1, 2])
-            sx = t * a[0, 0]
-            sy = t * a[1, 0]
-            for u in range(w):
-                depth[c, v, u] = t
-            # texel coordinates in 32.32 fixed point, stepped along the row
-            fx0 = int((wx0 * lres + FLOOR_OFFSET) * FIXED_ONE) - (FLOOR_OFFSET_INT << 32)
-            fy0 = int((wy0 * lres + FLOOR_OFFSET) * FIXED_ONE) - (FLOOR_OFFSET_INT << 32)
-            dfx = int(sx * lres * FIXED_ONE)
-            dfy = int(sy * lres * FIXED_ONE)
-            for u in range(w):
-                ix = (fx0 + u * dfx) >> 32
-                iy = (fy0 + u * dfy) >> 32
-                gx = (ix >> shift) - tx0
-                gy = (iy >> shift) - ty0
-                cls = 0
-                if level < 4 and 0 <= gx < WINDOW and 0 <= gy < WINDOW:
-                    slot = window[gy, gx]
-                    if slot >= 0:
-                        cls = pool[slot, iy & mask, ix & mask]
-                else:
-                    wx = wx0 + u * sx
-                    wy = wy0 + u * sy
-                    ci = int((wx - coarse_origin[0]) * inv_coarse + FLOOR_OFFSET) - FLOOR_OFFSET_INT
-                    cj = int((wy - coarse_origin[1]) * inv_coarse + FLOOR_OFFSET) - FLOOR_OFFSET_INT
-                    if 0 <= ci < cw and 0 <= cj < ch:
-                        cls = coarse[cj, ci]
-                row_cls[u] = cls
-                row_gl[u] = grain_pattern[(iy >> gshift) & 63, (ix >> gshift) & 63]
-            if not night:
+                    flat[c, v, 3 * u] = cr
+                    flat[c, v, 3 * u + 1] = cg
+                    flat[c, v, 3 * u + 2] = cb
+            else:
+                fog_k = int(t * (1.0 / FOG_DQ))
+                if fog_k >= n_fog:
+                    fog_k = n_fog - 1
+                tr = fog_lut[fog_k]
+                fres = 1.0 + elev
+                fres = sheen * fres * fres * fres * fres
+                if not night and (fog_k != pal_k or fres != pal_fres):
+                    pal_k, pal_fres = fog_k, fres
+                    for s in range(n_surf):
+                        for ch3 in range(3):
+                            base = albedo[s, ch3]
+                            add = fres * sky_h[ch3] if s >= 3 else 0.0
+                            for gl in range(GRAIN_LEVELS):
+                                lit = ground_light * (1.0 + grain * (gl / (GRAIN_LEVELS - 1) - 0.5))
+                                val = (base * lit + add) * tr + fog_col[ch3] * (1 - tr)
+                                pal[3 * (s * GRAIN_LEVELS + gl) + ch3] = _to_u8(val, contrast)
+                    for q in range(n_shade):
+                        r, g, b = np.uint32(pal[3 * q]), np.uint32(pal[3 * q + 1]), np.uint32(pal[3 * q + 2])
+                        pal32[q] = r | (g << 8) | (b << 16)
+                step = t * foot * inv_res
+                level = 0
+                while level < 4 and step >= 2.0:
+                    step *= 0.5
+                    level += 1
+                lv = min(level, 3)
+                pool = pools[lv]
+                lres = inv_res / (1 << lv)
+                wx0 = px + t * (a01 * v + a02)
+                wy0 = py + t * (a11 * v + a12)
+                sx = t * a00
+                sy = t * a10
+                tf = np.float32(t)
                 for u in range(w):
-                    cls = row_cls[u]
-                    gl = row_gl[u]
-                    rgb[c, v, u, 0] = row_pal[cls, gl, 0]
-                    rgb[c, v, u, 1] = row_pal[cls, gl, 1]
-                    rgb[c, v, u, 2] = row_pal[cls, gl, 2]
-                continue
+                    depth[c, v, u] = tf
+                # texel coordinates in 32.32 fixed point, stepped along the row
+                fx = int((wx0 * lres + FLOOR_OFFSET) * FIXED_ONE) - (FLOOR_OFFSET_INT << 32)
+                fy = int((wy0 * lres + FLOOR_OFFSET) * FIXED_ONE) - (FLOOR_OFFSET_INT << 32)
+                dfx = int(sx * lres * FIXED_ONE)
+                dfy = int(sy * lres * FIXED_ONE)
+                # shade index (class * GRAIN_LEVELS + grain level) of every pixel, the row walked in runs
+                # that stay on one tile (found from where the fixed-point coordinates cross a tile
+                # edge), so that a run reads its tile without per-pixel window look-ups
+                shift = TILE_SHIFT - lv
+                mask = (TILE >> lv) - 1
+                side = mask + 1
+                edge = 32 + shift
+                gshift = GRAIN_SHIFT[level]
+                u = 0
+                while u < w:
+                    ix = fx >> 32
+                    iy = fy >> 32
+                    tgx = ix >> shift
+                    tgy = iy >> shift
+                    gx = tgx - tx0
+                    gy = tgy - ty0
+                    if level < 4 and 0 <= gx < WINDOW and 0 <= gy < WINDOW:
+                        n = w - u
+                        if dfx > 0:
+                            n = min(n, (((tgx + 1) << edge) - fx + dfx - 1) // dfx)
+                        elif dfx < 0:
+                            n = min(n, (fx - (tgx << edge)) // -dfx + 1)
+                        if dfy > 0:
+                            n = min(n, (((tgy + 1) << edge) - fy + dfy - 1) // dfy)
+                        elif dfy < 0:
+                            n = min(n, (fy - (tgy << edge)) // -dfy + 1)
+                        slot = window[gy, gx]
+                        if slot >= 0:
+                            # indices first, in a loop without loads, then the reads
+                            fxk, fyk = fx, fy
+                            for k in range(n):
+                                lx = (fxk >> 32) & mask
+                                ly = (fyk >> 32) & mask
+                                texel[k] = ly * side + lx
+                                fxk += dfx
+                                fyk += dfy
+                            for k in range(n):
+                                shade[u + k] = pool[slot, texel[k]]
+                        else:
+                            for k in range(n):
+                                gi = ((fy + k * dfy) >> 32 >> gshift) & gmask
+                                gj = ((fx + k * dfx) >> 32 >> gshift) & gmask
+                                shade[u + k] = GRAIN[gi, gj]
+                        fx += n * dfx
+                        fy += n * dfy
+                        u += n
+                    else:
+                        # beyond the fine window: the coarse texture, one pixel at a time
+                        ci = int((wx0 + u * sx - co0) * inv_coarse + FLOOR_OFFSET) - FLOOR_OFFSET_INT
+                        cj = int((wy0 + u * sy - co1) * inv_coarse + FLOOR_OFFSET) - FLOOR_OFFSET_INT
+                        cls = 0
+                        if 0 <= ci < cw and 0 <= cj < ch:
+                            cls = coarse[cj, ci]
+                        shade[u] = cls * GRAIN_LEVELS + GRAIN[(iy >> gshift) & gmask, (ix >> gshift) & gmask]
+                        fx += dfx
+                        fy += dfy
+                        u += 1
+                if not night and packed:
+                    # four pixels are three little-endian words: r0 g0 b0 r1 | g1 b1 r2 g2 | b2 r3 g3 b3
+                    o = (c * h + v) * (3 * w // 4)
+                    for q in range(w // 4):
+                        p0, p1 = pal32[shade[4 * q]], pal32[shade[4 * q + 1]]
+                        p2, p3 = pal32[shade[4 * q + 2]], pal32[shade[4 * q + 3]]
+                        words[o + 3 * q] = p0 | (p1 << 24)
+                        words[o + 3 * q + 1] = (p1 >> 8) | (p2 << 16)
+                        words[o + 3 * q + 2] = (p2 >> 16) | (p3 << 8)
+                elif not night:
+                    for u in range(w):
+                        p = 3 * shade[u]
+                        flat[c, v, 3 * u] = pal[p]
+                        flat[c, v, 3 * u + 1] = pal[p + 1]
+                        flat[c, v, 3 * u + 2] = pal[p + 2]
+                else:
+                    for u in range(w):
+                        lit_row[u] = ground_light + head_gain * headlight[c, v, u]
+                    if light_pow2:
+                        for u in range(w):
+                            lamp_i[u] = int(math.floor((wx0 + u * sx - ox) * inv_light))
+                            lamp_j[u] = int(math.floor((wy0 + u * sy - oy) * inv_light))
+                    else:
+                        for u in range(w):
+                            lamp_i[u] = int(math.floor((wx0 + u * sx - ox) / light_res))
+                            lamp_j[u] = int(math.floor((wy0 + u * sy - oy) / light_res))
+                    # table reads here, so that the colour loop below has none and vectorises
+                    for u in range(w):
+                        li, lj = lamp_i[u], lamp_j[u]
+                        lit = lit_row[u]
+                        if 0 <= li < lw and 0 <= lj < lh:
+                            lit += lamp_gain * light[lj, li]
+                        sd = shade[u]
+                        lit_row[u] = lit * shade_gain[sd]
+                        wet[u] = shade_wet[sd]
+                        base0[u] = shade_albedo[sd, 0]
+                        base1[u] = shade_albedo[sd, 1]
+                        base2[u] = shade_albedo[sd, 2]
+                    sh0, sh1, sh2 = fres * sky_h[0], fres * sky_h[1], fres * sky_h[2]
+                    fog0, fog1, fog2 = fog_col[0] * (1 - tr), fog_col[1] * (1 - tr), fog_col[2] * (1 - tr)
+                    for u in range(w):
+                        lit = lit_row[u]
+                        add0 = sh0 * lit if wet[u] else 0.0
+                        add1 = sh1 * lit if wet[u] else 0.0
+                        add2 = sh2 * lit if wet[u] else 0.0
+                        x0 = ((base0[u] * lit + add0) * tr + fog0) * keep + grey
+                        x1 = ((base1[u] * lit + add1) * tr + fog1) * keep + grey
+                        x2 = ((base2[u] * lit + add2) * tr + fog2) * keep + grey
+                        flat[c, v, 3 * u] = np.uint8(min(max(x0, 0.0), 1.0) * 255.0 + 0.5)
+                        flat[c, v, 3 * u + 1] = np.uint8(min(max(x1, 0.0), 1.0) * 255.0 + 0.5)
+                        flat[c, v, 3 * u + 2] = np.uint8(min(max(x2, 0.0), 1.0) * 255.0 + 0.5)
             for u in range(w):
-                cls = row_cls[u]
-                wx = wx0 + u * sx
-                wy = wy0 + u * sy
-                lit = ground_light + head_gain * headlight[c, v, u]
-                li = int(math.floor((wx - light_origin[0]) / light_res))
-                lj = int(math.floor((wy - light_origin[1]) / light_res))
-                if 0 <= li < lw and 0 <= lj < lh:
-                    lit += lamp_gain * light[lj, li]
-                lit *= 1.0 + grain * (row_gl[u] / (GRAIN_LEVELS - 1) - 0.5)
-                for ch3 in range(3):
-                    add = fres * sky_h[ch3] * lit if cls >= 3 else 0.0
-                    val = (row_col[cls, ch3] * lit + add) * tr + fog_col[ch3] * (1 - tr)
-                    rgb[c, v, u, ch3] = _to_u8(val, contrast)
+                ids[c, v, u] = -1
+            # faces starting on this row join the active ones, kept in box then face order
+            while nxt < n_faces and face_rows[by_row[nxt], 0] == v:
+                j = by_row[nxt]
+                nxt += 1
+                pos = n_active
+                while pos > 0 and active[pos - 1] > j:
+                    active[pos] = active[pos - 1]
+                    pos -= 1
+                active[pos] = j
+                n_active += 1
+            for ka in range(n_active):
+                j = active[ka]
+                u0, u1 = _face_span(face_uv, j, face_n[j], v, w)
+                ia, ibv, ic = face_plane[j, 0], face_plane[j, 1] * v, face_plane[j, 2]
+                bi, f = face_id[j] // 6, face_id[j] % 6
+                ob = owner[bi]
+                # depths and depth tests first, in a loop that vectorises, then the writes
+                for k in range(u1 - u0 + 1):
+                    iz = ia * (u0 + k) + ibv + ic
+                    z = np.float32(1.0 / iz)
+                    span_z[k] = z
+                    span_hit[k] = not (iz <= 0.0) and not (z >= depth[c, v, u0 + k])
+                last_kk = face_kk[j]
+                c0, c1, c2 = face_col[j, 0], face_col[j, 1], face_col[j, 2]
+                for k in range(u1 - u0 + 1):
+                    if not span_hit[k]:
+                        continue
+                    u = u0 + k
+                    z = span_z[k]
+                    depth[c, v, u] = z
+                    ids[c, v, u] = ob
+                    kk = int(z * (1.0 / FOG_DQ))
+                    if kk >= n_fog:
+                        kk = n_fog - 1
+                    if kk != last_kk:
+                        last_kk = kk
+                        tk = fog_lut[kk]
+                        c0 = _to_u8(face_rgb[bi, f, 0] * tk + fog_col[0] * (1 - tk), contrast)
+                        c1 = _to_u8(face_rgb[bi, f, 1] * tk + fog_col[1] * (1 - tk), contrast)
+                        c2 = _to_u8(face_rgb[bi, f, 2] * tk + fog_col[2] * (1 - tk), contrast)
+                    flat[c, v, 3 * u] = c0
+                    flat[c, v, 3 * u + 1] = c1
+                    flat[c, v, 3 * u + 2] = c2
+                face_kk[j] = last_kk
+                face_col[j, 0], face_col[j, 1], face_col[j, 2] = c0, c1, c2
+            n_kept = 0
+            for ka in range(n_active):
+                if face_rows[active[ka], 1] > v:
+                    active[n_kept] = active[ka]
+                    n_kept += 1
+            n_active = n_kept
 
 
-@numba.njit(cache=True)
-def _grain_pattern() -> np.ndarray:
-    out = np.empty((64, 64), dtype=np.int64)
-    for j in range(64):
-        for i in range(64):
-            x = np.uint64(j * 64 + i + 1) * np.uint64(0x9E3779B97F4A7C15)
-            x = (x ^ (x >> np.uint64(29))) * np.uint64(0xBF58476D1CE4E5B9)
-            x = x ^ (x >> np.uint64(32))
-            out[j, i] = np.int64(x % np.uint64(GRAIN_LEVELS))
-    return out
-
-
-@numba.njit(cache=True)
-def render_parts(
-    rgb: np.ndarray,
-    depth: np.ndarray,
-    ids: np.ndarray,
+@numba.njit(cache=True, error_model="numpy")
+def coverage_counts(
+    h: int,
+    w: int,
     world2cam: np.ndarray,
     intr: np.ndarray,
     near: float,
     centre: np.ndarray,
     yaw: np.ndarray,
     half: np.ndarray,
-    face_rgb: np.ndarray,
     owner: np.ndarray,
-    fog_lut: np.ndarray,
-    fog_col: np.ndarray,
-    contrast: float,
-    mode: int,
     stamp: np.ndarray,
     counts: np.ndarray,
 ) -> None:
-    """Rasterise boxes into every camera.
+    """Pixels of every camera each owner's boxes cover, ignoring other owners, added into counts (N, C),
+    with the scratch buffer stamp (C, H, W) of the last owner counted at each pixel (initially -1)."""
+    face_id, face_n, face_uv, face_rows, face_plane = _face_buffers(yaw.shape[0])
+    for c in range(stamp.shape[0]):
+        n_faces = _camera_faces(
+            c, h, w, world2cam, intr, near, centre, yaw, half, face_id, face_n, face_uv, face_rows, face_plane
+        )
+        for j in range(n_faces):
+            ob = owner[face_id[j] // 6]
+            for v in range(face_rows[j, 0], face_rows[j, 1] + 1):
+                u0, u1 = _face_span(face_uv, j, face_n[j], v, w)
+                for u in range(u0, u1 + 1):
+                    if stamp[c, v, u] != ob:
+                        stamp[c, v, u] = ob
+                        counts[ob, c] += 1
 
-    mode 0: depth-tested shading into rgb/depth/ids. mode 1: per-owner coverage ignoring other owners,
-    counted into counts (N, C) with the scratch buffer stamp (C, H, W) (labels' unoccluded areas).
-    """
-    n_cam, h, w = depth.shape
-    n_fog = fog_lut.shape[0]
-    poly = np.empty((10, 3))
-    tmp = np.empty((10, 3))
-    pu = np.empty(10)
-    pv = np.empty(10)
-    axes = np.empty((3, 3))
-    for c in range(n_cam):
-        rot = world2cam[c, :, :3]
-        tr = world2cam[c, :, 3]
-        fx, fy, cx, cy = intr[c, 0, 0], intr[c, 1, 1], intr[c, 0, 2], intr[c, 1, 2]
-        nl = math.sqrt(fx * fx + cx * cx)
-        nr = math.sqrt(fx * fx + (w - 1 - cx) ** 2)
-        nt = math.sqrt(fy * fy + cy * cy)
-        nb = math.sqrt(fy * fy + (h - 1 - cy) ** 2)
-        for bi in range(yaw.shape[0]):
-            cwx, cwy, cwz = centre[bi, 0], centre[bi, 1], centre[bi, 2]
-            p0 = rot[0, 0] * cwx + rot[0, 1] * cwy + rot[0, 2] * cwz + tr[0]
-            p1 = rot[1, 0] * cwx + rot[1, 1] * cwy + rot[1, 2] * cwz + tr[1]
-            p2 = rot[2, 0] * cwx + rot[2, 1] * cwy + rot[2, 2] * cwz + tr[2]
-            hx, hy, hz = half[bi, 0], half[bi, 1], half[bi, 2]
-            radius = math.sqrt(hx * hx + hy * hy + hz * hz)
-            if p2 + radius < near:
-                continue
-            if (fx * p0 + cx * p2) / nl < -radius or (-fx * p0 + (w - 1 - cx) * p2) / nr < -radius:
-                continue
-            if (fy * p1 + cy * p2) / nt < -radius or (-fy * p1 + (h - 1 - cy) * p2) / nb < -radius:
-                continue
-            cs, sn = math.cos(yaw[bi]), math.sin(yaw[bi])
-            for k in range(3):
-                axes[0, k] = (rot[k, 0] * cs + rot[k, 1] * sn) * hx
-                axes[1, k] = (-rot[k, 0] * sn + rot[k, 1] * cs) * hy
-                axes[2, k] = rot[k, 2] * hz
-            ob = owner[bi]
-            for f in range(6):
-                ai = f // 2
-                sg = 1.0 if f % 2 == 0 else -1.0
-                bj = (ai + 1) % 3
-                ck = (ai + 2) % 3
-                fc0 = p0 + sg * axes[ai, 0]
-                fc1 = p1 + sg * axes[ai, 1]
-                fc2 = p2 + sg * axes[ai, 2]
-                n0, n1, n2 = sg * axes[ai, 0], sg * axes[ai, 1], sg * axes[ai, 2]
-                dpl = n0 * fc0 + n1 * fc1 + n2 * fc2
-                if dpl >= 0.0:
-                    continue  # back face
-                # face corners, cyclic
-                nv = 4
-                for q in range(4):
-                    s1 = 1.0 if q == 0 or q == 3 else -1.0
-                    s2 = 1.0 if q < 2 else -1.0
-                    poly[q, 0] = fc0 + s1 * axes[bj, 0] + s2 * axes[ck, 0]
-                    poly[q, 1] = fc1 + s1 * axes[bj, 1] + s2 * axes[ck, 1]
-                    poly[q, 2] = fc2 + s1 * axes[bj, 2] + s2 * axes[ck, 2]
-                # clip against z >= near
-                m = 0
-                for q in range(nv):
-                    q2 = (q + 1) % nv
-                    za, zb = poly[q, 2], poly[q2, 2]
-                    if za >= near:
-                        for k in range(3):
-                            tmp[m, k] = poly[q, k]
-                        m += 1
-                    if (za >= near) != (zb >= near):
-                        s = (near - za) / (zb - za)
-                        for k in range(3):
-                            tmp[m, k] = poly[q, k] + s * (poly[q2, k] - poly[q, k])
-                        m += 1
-                if m < 3:
-                    continue
-                vmin, vmax = 1e30, -1e30
-                for q in range(m):
-                    pu[q] = fx * tmp[q, 0] / tmp[q, 2] + cx
-                    pv[q] = fy * tmp[q, 1] / tmp[q, 2] + cy
-                    vmin = min(vmin, pv[q])
-                    vmax = max(vmax, pv[q])
-                r0 = max(0, int(math.ceil(vmin)))
-                r1 = min(h - 1, int(math.ceil(vmax)) - 1)
-                if r0 > r1:
-                    continue
-                ia = n0 / fx / dpl
-                ib = n1 / fy / dpl
-                ic = (n2 - n0 * cx / fx - n1 * cy / fy) / dpl
-                col0, col1, col2 = face_rgb[bi, f, 0], face_rgb[bi, f, 1], face_rgb[bi, f, 2]
-                for v in range(r0, r1 + 1):
-                    xl, xr = 1e30, -1e30
-                    for q in range(m):
-                        q2 = (q + 1) % m
-                        ya, yb = pv[q], pv[q2]
-                        if (ya <= v < yb) or (yb <= v < ya):
-                            x = pu[q] + (v - ya) * (pu[q2] - pu[q]) / (yb - ya)
-                            xl = min(xl, x)
-                            xr = max(xr, x)
-                    u0 = max(0, int(math.ceil(xl)))
-                    u1 = min(w - 1, int(math.ceil(xr)) - 1)
-                    for u in range(u0, u1 + 1):
-                        if mode == 1:
-                            if stamp[c, v, u] != ob:
-                                stamp[c, v, u] = ob
-                                counts[ob, c] += 1
-                            continue
-                        iz = ia * u + ib * v + ic
-                        if iz <= 0.0:
-                            continue
-                        z = np.float32(1.0 / iz)
-                        if z >= depth[c, v, u]:
-                            continue
-                        depth[c, v, u] = z
-                        ids[c, v, u] = ob
-                        kk = int(z * (1.0 / FOG_DQ))
-                        if kk >= n_fog:
-                            kk = n_fog - 1
-                        t = fog_lut[kk]
-                        _store(
-                            rgb, c, v, u,
-                            col0 * t + fog_col[0] * (1 - t),
-                            col1 * t + fog_col[1] * (1 - t),
-                            col2 * t + fog_col[2] * (1 - t),
-                            contrast,
-                        )  # fmt: skip
+
+def _any_role(roles: np.ndarray, wanted: tuple[Role, ...]) -> np.ndarray:
+    out = roles == int(wanted[0])
+    for role in wanted[1:]:
+        out |= roles == int(role)
+    return out
 
 
 def face_colours(
@@ -424,25 +614,17 @@ def face_colours(
 
     role_rgb (N, N_ROLES, 3) per actor; scenery parts (owner -1) use the fixed colours.
     """
-    fixed = np.zeros((1, N_ROLES, 3))
-    for role, colour in FIXED_COLOUR.items():
-        fixed[0, role] = colour
-    table = np.concatenate([role_rgb, fixed])
+    # the scenery's colours are one more actor's
+    table = np.concatenate([role_rgb, FIXED_TABLE[None]]).reshape(-1, 3)
     owner = np.where(parts.owner < 0, len(role_rgb), parts.owner)
-    albedo = table[owner[:, None], parts.roles]  # (B, 6, 3)
+    albedo = np.take(table, owner[:, None] * N_ROLES + parts.roles, axis=0)  # (B, 6, 3)
     c, s = np.cos(parts.yaw), np.sin(parts.yaw)
-    zero, one = np.zeros_like(c), np.ones_like(c)
-    normals = np.stack(
-        [
-            np.stack([c, s, zero], -1),
-            np.stack([-c, -s, zero], -1),
-            np.stack([-s, c, zero], -1),
-            np.stack([s, -c, zero], -1),
-            np.stack([zero, zero, one], -1),
-            np.stack([zero, zero, -one], -1),
-        ],
-        axis=1,
-    )  # (B, 6, 3)
+    normals = np.zeros((len(c), 6, 3))
+    normals[:, 0, 0], normals[:, 0, 1] = c, s
+    normals[:, 1, 0], normals[:, 1, 1] = -c, -s
+    normals[:, 2, 0], normals[:, 2, 1] = -s, c
+    normals[:, 3, 0], normals[:, 3, 1] = s, -c
+    normals[:, 4, 2], normals[:, 5, 2] = 1.0, -1.0
     shade = look.ambient + look.sun * np.maximum(normals @ SUN_DIR, 0.0)
     if look.night:
         scene = tiles.scene
@@ -467,18 +649,22 @@ def face_colours(
     out = albedo * shade[..., None]
     roles = parts.roles
     if look.night:
-        glow = np.isin(roles, [int(r) for r in EMISSIVE_AT_NIGHT])
+        glow = _any_role(roles, EMISSIVE_AT_NIGHT)
         out = np.where(glow[..., None], np.minimum(albedo * 1.4, 1.0), out)
     lit = np.zeros(len(owner), dtype=bool)
     actor = parts.owner >= 0
     lit[actor] = light_on[parts.owner[actor]]
     phase = int(np.floor(time * 3.0)) % 2
     on_role = int(Role.BEACON_RED) if phase == 0 else int(Role.BEACON_BLUE)
-    beacon = np.isin(roles, [int(r) for r in BEACONS])
+    beacon = _any_role(roles, BEACONS)
     flashing = beacon & lit[:, None] & (roles == on_role)
     out = np.where(beacon[..., None], albedo * 0.35 * shade[..., None], out)
     out = np.where(flashing[..., None], albedo, out)
     return np.ascontiguousarray(out, dtype=np.float32)
+
+
+def _most_refs(arrays: tuple[np.ndarray, ...]) -> int:
+    return max(sys.getrefcount(a) for a in arrays)
 
 
 class CameraRenderer:
@@ -495,6 +681,27 @@ class CameraRenderer:
         self._pos_e = np.ascontiguousarray(self.cam2ego[:, :3, 3])
         self._headlights: np.ndarray | None = None
         self._no_headlight = np.zeros((1, 1, 1), dtype=np.float32)
+        self._spare: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
+        # what _most_refs counts for arrays that nothing but their tuple holds
+        self._free_refs = _most_refs((np.empty(0), np.empty(0), np.empty(0)))
+        # the fog table of the last fog density rendered
+        self._fog: tuple[float, np.ndarray] | None = None
+
+    def _buffers(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """rgb, depth and ids arrays for a frame: those of one of the last SPARE_FRAMES frames that nothing
+        else holds any more (every pixel is drawn again), else new ones. Fresh arrays cost page faults,
+        about a fifth of a frame's time."""
+        for bufs in self._spare:
+            if _most_refs(bufs) <= self._free_refs:
+                return bufs
+        c, h, w = self.n, self.height, self.width
+        bufs = (
+            np.empty((c, h, w, 3), dtype=np.uint8),
+            np.empty((c, h, w), dtype=np.float32),
+            np.empty((c, h, w), dtype=np.int16),
+        )
+        self._spare = [bufs, *self._spare[: SPARE_FRAMES - 1]]
+        return bufs
 
     def _headlight_map(self) -> np.ndarray:
         """(C, H, W) ego headlight light on the ground seen by each pixel (fixed to the ego)."""
@@ -524,12 +731,13 @@ class CameraRenderer:
         self, ego: EgoState, tiles: TileCache, parts: Parts, face_rgb: np.ndarray, look: Look
     ) -> CameraFrame:
         """Images, depth and actor ids of all cameras (before post-processing)."""
-        c, h, w = self.n, self.height, self.width
-        rgb = np.empty((c, h, w, 3), dtype=np.uint8)
-        depth = np.empty((c, h, w), dtype=np.float32)
-        ids = np.full((c, h, w), -1, dtype=np.int16)
-        if c == 0:
-            return CameraFrame(rgb, depth, ids)
+        if self.n == 0:
+            return CameraFrame(
+                np.empty((0, 0, 0, 3), dtype=np.uint8),
+                np.empty((0, 0, 0), dtype=np.float32),
+                np.empty((0, 0, 0), dtype=np.int16),
+            )
+        rgb, depth, ids = self._buffers()
         ego2world = ego.ego2world()
         ray_w = np.ascontiguousarray(ego2world[None, :3, :3] @ self._ray_e)
         pos_w = np.ascontiguousarray(
@@ -537,27 +745,24 @@ class CameraRenderer:
         )
         window, tx0, ty0 = tiles.window(ego.x, ego.y)
         scene = tiles.scene
-        fog_lut = np.exp(-look.fog_density * np.arange(FOG_N) * FOG_DQ).astype(np.float32)
-        fog_col = np.asarray(look.fog_colour, dtype=np.float64)
+        if self._fog is None or self._fog[0] != look.fog_density:
+            lut = np.exp(-look.fog_density * np.arange(FOG_N) * FOG_DQ).astype(np.float32)
+            self._fog = (look.fog_density, lut)
+        fog_lut = self._fog[1]
         params = np.array(
             [look.ground_light, look.headlight_gain, look.lamp_gain, look.sheen, look.grain, look.contrast]
         )
-        render_ground(
-            rgb, depth, ray_w, pos_w, self._headlight_map() if look.night else self._no_headlight,
-            tiles.pool, *tiles.mips, window, tx0, ty0,
+        render_cameras(
+            rgb, depth, ids, ray_w, pos_w, self._headlight_map() if look.night else self._no_headlight,
+            tuple(p.reshape(len(p), -1) for p in (tiles.pool, *tiles.mips)), window, tx0, ty0,
             scene.coarse, np.array(scene.coarse_origin), scene.coarse_res,
             scene.light, np.array(scene.light_origin), scene.light_res,
             look.albedo.astype(np.float64), params,
             np.asarray(look.sky_horizon, dtype=np.float64), np.asarray(look.sky_zenith, dtype=np.float64),
-            fog_lut, fog_col,
+            fog_lut, np.asarray(look.fog_colour, dtype=np.float64),
+            self.world2cam(ego), self.intrinsics, self.rig.near_plane,
+            parts.centre, parts.yaw, parts.half, face_rgb, parts.owner,
         )  # fmt: skip
-        if len(parts):
-            render_parts(
-                rgb, depth, ids, self.world2cam(ego), self.intrinsics, self.rig.near_plane,
-                parts.centre, parts.yaw, parts.half, face_rgb, parts.owner,
-                fog_lut, fog_col, look.contrast, 0,
-                np.zeros((1, 1, 1), dtype=np.int32), np.zeros((1, 1), dtype=np.int64),
-            )  # fmt: skip
         return CameraFrame(rgb, depth, ids)
 
     def coverage(self, ego: EgoState, parts: Parts, n_actors: int) -> np.ndarray:
@@ -567,13 +772,9 @@ class CameraRenderer:
         if self.n == 0 or not keep.any():
             return counts
         stamp = np.full((self.n, self.height, self.width), -1, dtype=np.int32)
-        dummy = np.zeros((self.n, self.height, self.width), dtype=np.float32)
-        render_parts(
-            np.zeros((1, 1, 1, 3), dtype=np.uint8), dummy, np.zeros((1, 1, 1), dtype=np.int16),
-            self.world2cam(ego), self.intrinsics, self.rig.near_plane,
-            parts.centre[keep], parts.yaw[keep], parts.half[keep],
-            np.zeros((int(keep.sum()), 6, 3), dtype=np.float32), parts.owner[keep],
-            np.ones(1, dtype=np.float32), np.zeros(3), 0.0, 1, stamp, counts,
+        coverage_counts(
+            self.height, self.width, self.world2cam(ego), self.intrinsics, self.rig.near_plane,
+            parts.centre[keep], parts.yaw[keep], parts.half[keep], parts.owner[keep], stamp, counts,
         )  # fmt: skip
         return counts
 

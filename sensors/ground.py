@@ -3,8 +3,9 @@
 The MapData turns once into convex quads, each with a surface class, drawn in painter's order: sidewalk,
 kerb, asphalt, then markings (white dashed and solid dividers, double yellow centre line, edge lines
 just inside road boundaries, zebra crossings, stop lines). Tiles of 25.6 m at 5 cm are rasterised on
-demand near the ego and kept in a fixed pool; farther ground comes from a coarse whole-map texture
-without markings. Urban roads (speed limit up to 60 km/h) get sidewalks and street lamps; the lamps'
+demand near the ego and kept in a fixed pool, each texel with its grain level (a fixed pseudo-random
+pattern of 20 cm cells that gives the surfaces texture); farther ground comes from a coarse whole-map
+texture without markings. Urban roads (speed limit up to 60 km/h) get sidewalks and street lamps; the lamps'
 light on the ground is a coarse light map for night scenes.
 """
 
@@ -40,6 +41,10 @@ MIP_LEVELS = 4
 WINDOW = 9  # tiles per side of the fine window around the ego
 POOL = 128  # tiles kept in memory
 COARSE_MAX = 2048  # texels per side of the coarse texture at most
+GRAIN_LEVELS = 4
+GRAIN_SIDE = 64  # grain cells per side of the repeating pattern
+# log2 of the texels per grain cell side at mip levels 0..3 and the coarse texture: 20 cm cells, then 40 cm
+GRAIN_SHIFT = (2, 1, 0, 0, 0)
 URBAN_SPEED = 16.7  # m/s: roads up to this limit have sidewalks and street lamps
 
 LINE_WIDTH = 0.15
@@ -77,10 +82,31 @@ class GroundScene:
     boundary_segments: np.ndarray
 
 
+def _grain_pattern() -> np.ndarray:
+    """(GRAIN_SIDE, GRAIN_SIDE) uint8 grain level of every cell of the repeating pattern (a hash)."""
+    with np.errstate(over="ignore"):
+        x = np.arange(1, GRAIN_SIDE * GRAIN_SIDE + 1, dtype=np.uint64) * np.uint64(0x9E3779B97F4A7C15)
+        x = (x ^ (x >> np.uint64(29))) * np.uint64(0xBF58476D1CE4E5B9)
+        x = x ^ (x >> np.uint64(32))
+    return (x % np.uint64(GRAIN_LEVELS)).astype(np.uint8).reshape(GRAIN_SIDE, GRAIN_SIDE)
+
+
+GRAIN = _grain_pattern()
+
+
+def _grain_tile(level: int) -> np.ndarray:
+    """(side, side) grain levels of one tile at a mip level; tiles hold whole patterns, so every tile
+    shares it."""
+    side = TILE >> level
+    cells = np.arange(side) >> GRAIN_SHIFT[level]
+    return GRAIN[(cells % GRAIN_SIDE)[:, None], (cells % GRAIN_SIDE)[None, :]]
+
+
 @dataclass
 class TileCache:
     """Fine tiles of one GroundScene: a fixed pool, the tile -> slot table and least-recent use order.
 
+    Texels hold `shade = class * GRAIN_LEVELS + grain level`, so the cameras read both at once.
     `mips` hold each tile at 2x, 4x and 8x coarser texels (the highest class of each block, so markings
     survive) for distant ground, which keeps texture reads cache-friendly and thin lines from aliasing.
     """
@@ -95,6 +121,9 @@ class TileCache:
     slots: dict[tuple[int, int], int] = field(default_factory=dict)
     last_used: np.ndarray = field(default_factory=lambda: np.full(POOL, -1, dtype=np.int64))
     clock: int = 0
+    # the last window's first tile column and row and its table: while the ego stays on the same tile
+    # the table is the same, and only the use order needs updating
+    _last: tuple[int, int, np.ndarray] | None = field(default=None, repr=False)
 
     def window(self, x: float, y: float) -> tuple[np.ndarray, int, int]:
         """Slots (WINDOW, WINDOW) int32 of the tiles around (x, y): -1 grass only, else a pool index.
@@ -104,10 +133,15 @@ class TileCache:
         self.clock += 1
         tx0 = int(np.floor(x / TILE_M)) - WINDOW // 2
         ty0 = int(np.floor(y / TILE_M)) - WINDOW // 2
+        if self._last is not None and self._last[:2] == (tx0, ty0):
+            table = self._last[2]
+            self.last_used[table[table >= 0]] = self.clock
+            return table.copy(), tx0, ty0
         table = np.full((WINDOW, WINDOW), -1, dtype=np.int32)
         for gy in range(WINDOW):
             for gx in range(WINDOW):
                 table[gy, gx] = self._slot(tx0 + gx, ty0 + gy)
+        self._last = (tx0, ty0, table.copy())
         return table, tx0, ty0
 
     def _slot(self, tx: int, ty: int) -> int:
@@ -129,17 +163,19 @@ class TileCache:
         for old_key, old_slot in list(self.slots.items()):
             if old_slot == slot:
                 del self.slots[old_key]
-        tile = self.pool[slot]
-        tile[:] = Surface.GRASS
-        fill_quads(tile, x0, y0, RES, self.scene.quads[hit], self.scene.classes[hit])
-        level = tile
-        for mip in self.mips:
+        level = np.full((TILE, TILE), Surface.GRASS, dtype=np.uint8)
+        fill_quads(level, x0, y0, RES, self.scene.quads[hit], self.scene.classes[hit])
+        self.pool[slot] = level * GRAIN_LEVELS + _GRAIN_TILES[0]
+        for k, mip in enumerate(self.mips, 1):
             n = level.shape[0] // 2
             level = level.reshape(n, 2, n, 2).max(axis=(1, 3))
-            mip[slot] = level
+            mip[slot] = level * GRAIN_LEVELS + _GRAIN_TILES[k]
         self.slots[key] = slot
         self.last_used[slot] = self.clock
         return slot
+
+
+_GRAIN_TILES = tuple(_grain_tile(k) for k in range(MIP_LEVELS))
 
 
 @numba.njit(cache=True)

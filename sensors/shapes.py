@@ -297,23 +297,44 @@ def _splitmix(x: np.ndarray) -> np.ndarray:
     return x ^ (x >> np.uint64(31))
 
 
+def _mixed_ids(seed: int, ids: np.ndarray) -> np.ndarray:
+    base = _splitmix(np.array([seed & 0xFFFFFFFFFFFFFFFF], dtype=np.uint64))[0]
+    return _splitmix(ids.astype(np.uint64) ^ base)
+
+
+def _salt_bits(salt: int) -> np.uint64:
+    return np.uint64(salt * 0x632BE59BD9B4E019 & 0xFFFFFFFFFFFFFFFF)
+
+
 def actor_hash(seed: int, ids: np.ndarray, salt: int) -> np.ndarray:
     """(N,) uint64 stable pseudo-random numbers per (seed, actor id, salt)."""
     with np.errstate(over="ignore"):
-        base = _splitmix(np.array([seed & 0xFFFFFFFFFFFFFFFF], dtype=np.uint64))[0]
-        mixed = _splitmix(ids.astype(np.uint64) ^ base)
-        return _splitmix(mixed ^ np.uint64(salt * 0x632BE59BD9B4E019 & 0xFFFFFFFFFFFFFFFF))
+        return _splitmix(_mixed_ids(seed, ids) ^ _salt_bits(salt))
+
+
+def _fixed_table() -> np.ndarray:
+    table = np.zeros((N_ROLES, 3))
+    for role, colour in FIXED_COLOUR.items():
+        table[role] = colour
+    return table
+
+
+# (N_ROLES, 3) FIXED_COLOUR by role, zero for the roles that vary per actor
+FIXED_TABLE = _fixed_table()
+# role_colours' draws, one salt each
+_SALTS = np.array([_salt_bits(salt) for salt in range(1, 9)], dtype=np.uint64)
 
 
 def role_colours(actors: ActorArray, seed: int) -> np.ndarray:
     """(N, N_ROLES, 3) linear colours of every role for every actor, drawn from the seed per actor id."""
     n = len(actors)
-    out = np.zeros((n, N_ROLES, 3))
-    for role, colour in FIXED_COLOUR.items():
-        out[:, role] = colour
+    out = np.repeat(FIXED_TABLE[None], n, axis=0)
+    with np.errstate(over="ignore"):
+        # actor_hash for salts 1..8 at once
+        hashes = _splitmix(_mixed_ids(seed, actors.id)[None, :] ^ _SALTS[:, None])
 
     def pick(palette: np.ndarray, salt: int) -> np.ndarray:
-        return palette[(actor_hash(seed, actors.id, salt) % np.uint64(len(palette))).astype(np.int64)]
+        return palette[(hashes[salt - 1] % np.uint64(len(palette))).astype(np.int64)]
 
     kind = actors.kind.astype(np.int64)
     body = pick(CAR_PAINT, 1)

@@ -165,7 +165,7 @@ def radar_attenuation_db_per_km(weather: Weather) -> float:
     return 10.0 * rain
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, inline="always")
 def _hash(x: np.uint64) -> np.uint64:
     x = x + np.uint64(0x9E3779B97F4A7C15)
     x = (x ^ (x >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
@@ -179,6 +179,8 @@ def post_process(
 ) -> None:
     """Rain streaks (short bright slanted lines, nearer ones longer) and sensor noise, in place."""
     n_cam, h, w, _ = rgb.shape
+    # rows as flat (W * 3) runs, so that the noise loop vectorises
+    flat = rgb.reshape((n_cam, h, w * 3))
     for c in range(n_cam):
         for k in range(streaks):
             r = _hash(seed ^ np.uint64(c * 1000003 + k * 7919 + 1))
@@ -207,9 +209,9 @@ def post_process(
                     b = ((r >> np.uint64(24)) & np.uint64(0xFFFFFF)) * (1.0 / 16777216.0) - 0.5
                     e = (a + b) * amp
                     for ch in range(3):
-                        val = rgb[c, v, u, ch] + e
+                        val = flat[c, v, 3 * u + ch] + e
                         if val < 0.0:
                             val = 0.0
                         elif val > 255.0:
                             val = 255.0
-                        rgb[c, v, u, ch] = np.uint8(val + 0.5)
+                        flat[c, v, 3 * u + ch] = np.uint8(val + 0.5)
