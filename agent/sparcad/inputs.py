@@ -100,22 +100,32 @@ def radar_array(obs: Observation, max_points: int) -> np.ndarray:
 def _images(obs: Observation, size: tuple[int, int]) -> tuple[torch.Tensor, np.ndarray]:
     if obs.images is None or obs.cam_intrinsics is None or obs.cam2ego is None:
         raise ValueError("the SpaRC-AD agent needs camera images, intrinsics and cam2ego in the Observation")
-    images = torch.from_numpy(np.ascontiguousarray(obs.images)).permute(0, 3, 1, 2)
+    pixels = torch.from_numpy(np.ascontiguousarray(obs.images))  # (M, H, W, 3)
     intrinsics = np.array(obs.cam_intrinsics, dtype=np.float64)
-    h, w = images.shape[-2:]
-    if (h, w) != tuple(size):
-        sy, sx = size[0] / h, size[1] / w
-        images = F.interpolate(
-            images.float(), size=size, mode="bilinear", align_corners=False, antialias=True
-        )
-        intrinsics[:, 0, 0] *= sx
-        intrinsics[:, 1, 1] *= sy
-        intrinsics[:, 0, 2] = (intrinsics[:, 0, 2] + 0.5) * sx - 0.5
-        intrinsics[:, 1, 2] = (intrinsics[:, 1, 2] + 0.5) * sy - 0.5
-    elif images.dtype != torch.uint8:
-        images = images.float()
-    # uint8 minus the float mean converts on the fly: one pass over the pixels fewer, the same values.
+    m, h, w, _ = pixels.shape
+    if (h, w) == tuple(size):
+        return _normalised_rows(pixels if pixels.dtype == torch.uint8 else pixels.float()), intrinsics
+    sy, sx = size[0] / h, size[1] / w
+    images = F.interpolate(
+        pixels.permute(0, 3, 1, 2).float(), size=size, mode="bilinear", align_corners=False, antialias=True
+    )
+    intrinsics[:, 0, 0] *= sx
+    intrinsics[:, 1, 1] *= sy
+    intrinsics[:, 0, 2] = (intrinsics[:, 0, 2] + 0.5) * sx - 0.5
+    intrinsics[:, 1, 2] = (intrinsics[:, 1, 2] + 0.5) * sy - 0.5
     return (images - _IMAGE_MEAN).div_(_IMAGE_STD), intrinsics
+
+
+def _normalised_rows(pixels: torch.Tensor) -> torch.Tensor:
+    """(M, H, W, 3) pixels -> (M, 3, H, W) normalised floats (a channels-last view).
+
+    Each image row is one run of W x 3 values against the mean and std repeated W times: per value the
+    same arithmetic as broadcasting against (3, 1, 1), but over a contiguous run rather than a run of 3,
+    several times faster. A uint8 minus the float mean converts on the fly: one pass over the pixels fewer.
+    """
+    m, h, w, c = pixels.shape
+    mean, std = _IMAGE_MEAN.flatten().repeat(w), _IMAGE_STD.flatten().repeat(w)
+    return (pixels.view(m * h, w * c) - mean).div_(std).view(m, h, w, c).permute(0, 3, 1, 2)
 
 
 def projection_matrices(intrinsics: np.ndarray, cam2ego: np.ndarray) -> np.ndarray:
