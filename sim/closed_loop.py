@@ -47,8 +47,11 @@ class ClosedLoop:
             if plan.control is not None:
                 control = plan.control
             else:
+                target = plan.route_target
+                if target is not None:
+                    target = reframe_waypoints(target[None], planned_at, world.ego)[0]
                 control = self.tracker.track(
-                    reframe_waypoints(plan.waypoints, planned_at, world.ego), world.ego
+                    reframe_waypoints(plan.waypoints, planned_at, world.ego), world.ego, target
                 )
             self.last_control = control
             self.world = self.sim.step(control)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 
@@ -13,6 +14,8 @@ from sim.types import Command
 WAYPOINT_STEP = 1.0
 LANE_CHANGE_LENGTH = 25.0
 TARGET_MIN_DISTANCE = 4.0
+TARGET_SPACING = 50.0
+LANE_CHANGES = (int(Command.CHANGE_LANE_LEFT), int(Command.CHANGE_LANE_RIGHT))
 COMMAND_LOOKAHEAD = 15.0
 
 
@@ -57,18 +60,42 @@ class Route:
         d = np.linalg.norm(self.waypoints[lo:hi] - xy, axis=1)
         return lo + int(np.argmin(d))
 
+    @cached_property
+    def target_indices(self) -> np.ndarray:
+        """The waypoints an agent is given as route targets: the route downsampled as the CARLA
+        leaderboard's `downsample_route(plan, 50)` does for Bench2Drive's agents, keeping every
+        lane-change point, the first point of each other command and one point every 50 m."""
+        keep = []
+        previous = None
+        travelled = 0.0
+        last = len(self.commands) - 1
+        for i, command in enumerate(self.commands.tolist()):
+            changes = command != previous and previous not in LANE_CHANGES
+            if command in LANE_CHANGES or changes or travelled > TARGET_SPACING or i == last:
+                keep.append(i)
+                travelled = 0.0
+            else:
+                travelled += float(self.stations[i] - self.stations[i - 1])
+            previous = command
+        return np.array(keep, dtype=np.int64)
+
     def target_and_command(self, xy: np.ndarray, yaw: float, index: int) -> tuple[np.ndarray, Command]:
-        """The next route point at least 4 m ahead in the ego frame and the command governing it."""
-        ahead = index
+        """The route target point in the ego frame and the command governing it, for the ego at `xy`
+        whose nearest waypoint is `index`. The target is the first of `target_indices` from the first
+        waypoint ahead more than 4 m away, as Bench2Drive's RoutePlanner(4 m) pops the targets the
+        ego has reached; the command is the first other than lane-follow from `index` to 15 m past
+        that waypoint."""
+        near = index
         while (
-            ahead < len(self.waypoints) - 1
-            and np.linalg.norm(self.waypoints[ahead] - xy) < TARGET_MIN_DISTANCE
+            near < len(self.waypoints) - 1 and np.linalg.norm(self.waypoints[near] - xy) < TARGET_MIN_DISTANCE
         ):
-            ahead += 1
-        look = min(len(self.waypoints), ahead + int(COMMAND_LOOKAHEAD / WAYPOINT_STEP))
+            near += 1
+        look = min(len(self.waypoints), near + int(COMMAND_LOOKAHEAD / WAYPOINT_STEP))
         upcoming = self.commands[index:look]
         special = upcoming[upcoming != Command.LANE_FOLLOW]
         command = Command(int(special[0])) if len(special) else Command.LANE_FOLLOW
+        reached = self.target_indices[self.target_indices >= near]
+        ahead = int(reached[0]) if len(reached) else len(self.waypoints) - 1
         target = world_to_local(self.waypoints[ahead][None], xy[0], xy[1], yaw)[0]
         return target, command
 

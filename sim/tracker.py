@@ -28,6 +28,8 @@ class TrackerGains:
     brake_ratio: float = 1.1
     clip_delta: float = 0.25
     aim_dist: float = 4.0
+    angle_thresh: float = 0.3
+    dist_thresh: float = 10.0
 
 
 class PID:
@@ -52,8 +54,14 @@ class PIDTracker:
         self._turn = PID(gains.turn_kp, gains.turn_ki, gains.turn_kd, gains.turn_window)
         self._speed = PID(gains.speed_kp, gains.speed_ki, gains.speed_kd, gains.speed_window)
 
-    def track(self, waypoints: np.ndarray, ego: EgoState) -> Control:
-        """Control for ego-frame waypoints (6, 2) at 0.5 s spacing, relative to `ego` now."""
+    def track(self, waypoints: np.ndarray, ego: EgoState, target: np.ndarray | None = None) -> Control:
+        """Control for ego-frame waypoints (6, 2) at 0.5 s spacing, relative to `ego` now.
+
+        target: the route target point (2,) in the same frame, Bench2Drive's `local_command_xy`. When
+        given, the tracker steers at it instead of the plan's aim point, as Bench2Drive's PID does,
+        if that needs the smaller angle, or if the plan's last segment points more than
+        `angle_thresh` (x 90 degrees) away from it while it is less than `dist_thresh` ahead: its
+        filter for outlier plans."""
         g = self.gains
         pairs = len(waypoints) - 1
         desired_speed = float(np.sum(np.linalg.norm(np.diff(waypoints, axis=0), axis=1)) * 2.0 / pairs)
@@ -65,7 +73,13 @@ class PIDTracker:
             if abs(g.aim_dist - best) > abs(g.aim_dist - midpoints[i]):
                 aim = waypoints[i]
                 best = midpoints[i]
-        angle = np.degrees(np.arctan2(aim[1], aim[0])) / 90.0
+        angle = _heading(aim)
+        if target is not None:
+            angle_target = _heading(target)
+            angle_last = _heading(waypoints[-1] - waypoints[-2])
+            outlier = abs(angle_target - angle_last) > g.angle_thresh and target[0] < g.dist_thresh
+            if abs(angle_target) < abs(angle) or outlier:
+                angle = angle_target
         steer = float(np.clip(self._turn.step(angle), -1.0, 1.0))
         speed = ego.speed
         brake = desired_speed < g.brake_speed or (speed / max(desired_speed, 1e-6)) > g.brake_ratio
@@ -74,6 +88,11 @@ class PIDTracker:
         if brake:
             return Control(steer=steer, throttle=0.0, brake=1.0)
         return Control(steer=steer, throttle=throttle, brake=0.0)
+
+
+def _heading(xy: np.ndarray) -> float:
+    """The direction of an ego-frame point, in units of 90 degrees (left positive)."""
+    return float(np.degrees(np.arctan2(xy[1], xy[0])) / 90.0)
 
 
 def reframe_waypoints(waypoints: np.ndarray, planned_at: EgoState, now: EgoState) -> np.ndarray:

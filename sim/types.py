@@ -297,7 +297,9 @@ class Plan:
     """An agent's output at one agent tick.
 
     waypoints: (6, 2) ego-frame positions at 0.5 s spacing; control: bypasses the tracker when set;
-    detections/map_polylines/forecasts: optional perception outputs for recordings and metrics.
+    route_target: (2,) the Observation's route target point, for agents that let the tracker steer
+    at it as Bench2Drive's PID does (`PIDTracker.track`); detections/map_polylines/forecasts:
+    optional perception outputs for recordings and metrics.
     """
 
     waypoints: np.ndarray
@@ -305,6 +307,7 @@ class Plan:
     detections: dict[str, np.ndarray] | None = None
     map_polylines: dict[str, np.ndarray] | None = None
     forecasts: np.ndarray | None = None
+    route_target: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         waypoints = np.asarray(self.waypoints, dtype=np.float64)
@@ -313,6 +316,11 @@ class Plan:
         if not np.all(np.isfinite(waypoints)):
             raise ValueError("Plan.waypoints contains NaN or infinity")
         object.__setattr__(self, "waypoints", _frozen(waypoints))
+        if self.route_target is not None:
+            target = np.asarray(self.route_target, dtype=np.float64)
+            if target.shape != (2,) or not np.all(np.isfinite(target)):
+                raise ValueError(f"Plan.route_target must be 2 finite numbers, got {target!r}")
+            object.__setattr__(self, "route_target", _frozen(target))
 
 
 @dataclass(frozen=True)

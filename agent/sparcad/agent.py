@@ -116,6 +116,7 @@ class SparcAdAgent:
             detections=prediction.detections,
             map_polylines=prediction.map_polylines,
             forecasts=prediction.forecasts,
+            route_target=obs.target_point,
         )
 
 

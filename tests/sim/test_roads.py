@@ -107,3 +107,37 @@ def test_exit_and_merge_layouts_connect():
     mg = highway_with_merge("m", 100.0, 80.0, 100.0, lanes=2).map_data()
     ramp = mg.lanes[mg.lane_index[("r0", "r1", 0)]]
     assert [mg.lanes[s].key for s in ramp.successors] == [("r1", "c2", 2)]
+
+
+def test_route_targets_are_downsampled_as_the_leaderboard_does():
+    m = four_way_junction("j", lanes=1).map_data()
+    route = build_route(
+        m, "r", lane_path(m, [("o3", "i3", 0), ("i3", "i2~", 0), ("i2~", "o2~", 0)], 50.0, 40.0)
+    )
+    commands = route.commands
+    kept = route.target_indices
+    # A brute-force reading of downsample_route(plan, 50): a point is kept where the command changes,
+    # at the end, or once more than 50 m have passed since the last kept point.
+    expected = [0]
+    for i in range(1, len(commands)):
+        gap = route.stations[i - 1] - route.stations[expected[-1]]
+        if commands[i] != commands[i - 1] or gap > 50.0 or i == len(commands) - 1:
+            expected.append(i)
+    assert kept.tolist() == expected
+    turn = int(np.flatnonzero(commands == Command.LEFT)[0])
+    assert turn in kept
+
+
+def test_route_target_is_the_next_kept_point_beyond_4_m():
+    m = corridor("t", (Section(300.0),), lanes_forward=1).map_data()
+    route = build_route(m, "r", lane_path(m, [("c0", "c1", 0)], 0.0, 300.0))
+    kept = route.target_indices
+    assert len(kept) > 3 and np.diff(route.stations[kept]).max() <= 52.0
+    ego = route.waypoints[kept[1]] - np.array([3.0, 0.0])  # 3 m short of a kept point: it is reached
+    index = route.nearest_index(ego)
+    target, command = route.target_and_command(ego, 0.0, index)
+    assert target == pytest.approx(route.waypoints[kept[2]] - ego)
+    assert command == Command.LANE_FOLLOW
+    ego = route.waypoints[kept[1]] - np.array([10.0, 0.0])
+    target, _ = route.target_and_command(ego, 0.0, route.nearest_index(ego))
+    assert target == pytest.approx(route.waypoints[kept[1]] - ego)

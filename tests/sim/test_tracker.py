@@ -52,3 +52,27 @@ def test_reframe_waypoints_is_a_rigid_motion():
     moved = reframe_waypoints(waypoints, before, after)
     assert moved[:, 0] == pytest.approx(waypoints[:, 0] - 1.0)
     assert moved[:, 1] == pytest.approx(np.zeros(6), abs=1e-12)
+
+
+def test_route_target_is_steered_at_when_it_needs_the_smaller_angle():
+    left = np.array([[3.0, 1.0], [5.0, 2.0], [7.0, 3.0], [9.0, 4.0], [11.0, 5.0], [13.0, 6.0]])
+    target = np.array([20.0, 2.0])
+    angle = np.degrees(np.arctan2(2.0, 20.0)) / 90.0  # 0.063 against the plan's 0.205
+    expected = 0.75 * angle + 0.75 * angle / 40 + 0.3 * angle
+    assert PIDTracker().track(left, EgoState(0, 0, 0, 4.0), target).steer == pytest.approx(expected)
+    # A target far to the side loses to the plan's aim point, (3, 1).
+    plan_angle = np.degrees(np.arctan2(1.0, 3.0)) / 90.0
+    wide = PIDTracker().track(left, EgoState(0, 0, 0, 4.0), np.array([20.0, 15.0]))
+    assert wide.steer == pytest.approx(0.75 * plan_angle + 0.75 * plan_angle / 40 + 0.3 * plan_angle)
+
+
+def test_route_target_overrides_a_plan_pointing_away_from_it_within_10_m():
+    plan = straight(4.0)  # aim straight ahead: angle 0, the smaller one, so only the outlier rule can win
+    near_left = np.array([5.0, 4.0])  # 0.43 (x 90 deg) from the plan's last segment, 5 m ahead
+    angle = np.degrees(np.arctan2(4.0, 5.0)) / 90.0
+    expected = 0.75 * angle + 0.75 * angle / 40 + 0.3 * angle
+    assert PIDTracker().track(plan, EgoState(0, 0, 0, 4.0), near_left).steer == pytest.approx(expected)
+    far_left = np.array([12.0, 9.6])  # the same direction, 12 m ahead: the plan is kept
+    assert PIDTracker().track(plan, EgoState(0, 0, 0, 4.0), far_left).steer == pytest.approx(0.0)
+    slight = np.array([5.0, 1.0])  # 0.126 away from the plan: not an outlier
+    assert PIDTracker().track(plan, EgoState(0, 0, 0, 4.0), slight).steer == pytest.approx(0.0)
