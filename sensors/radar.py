@@ -462,13 +462,20 @@ def _within(rows: np.ndarray, x: float, y: float, limit: float) -> np.ndarray:
         # the squared distance decides all but a sliver at the limit, where hypot decides as numpy's does
         keep[i] = d2 < inner or (not d2 > outer and math.hypot(dx, dy) < limit)
     out = np.empty((keep.sum(), rows.shape[1]))
+    _compact(rows, keep, out)
+    return out
+
+
+@numba.njit(cache=True, inline="always")
+def _compact(rows: np.ndarray, keep: np.ndarray, out: np.ndarray) -> int:
+    """Copies the kept rows, in order, to the top of out (which may be rows itself); returns their number."""
     n = 0
     for i in range(rows.shape[0]):
         if keep[i]:
             for k in range(rows.shape[1]):
                 out[n, k] = rows[i, k]
             n += 1
-    return out
+    return n
 
 
 @numba.njit(cache=True)
@@ -537,14 +544,7 @@ def radar_sweeps(
             raw, state, sensors[j], bm, boxes, cs, geo, velocity, rcs_db, fluctuating, ids, clutter,
             segments, params, cand, cand_sight, clutter_sight,
         )  # fmt: skip
-        keep = _merge(raw[:n], bm)
-        kept = 0
-        for i in range(n):
-            if keep[i]:
-                for k in range(N_RAW):
-                    raw[kept, k] = raw[i, k]
-                kept += 1
-        ring_count[radar[j], slots[j]] = kept
+        ring_count[radar[j], slots[j]] = _compact(raw[:n], _merge(raw[:n], bm), raw)
 
 
 @numba.njit(cache=True)
