@@ -8,11 +8,13 @@ from __future__ import annotations
 
 from collections.abc import Callable
 
+import numpy as np
+
 from sim.backends.base import TrafficBackend
 from sim.scene import Scene
 from sim.simulation import Simulation
 from sim.tracker import PIDTracker, reframe_waypoints
-from sim.types import AGENT_HZ, SIM_HZ, Control, Plan, WorldState
+from sim.types import AGENT_HZ, SIM_HZ, Control, EgoState, Plan, WorldState
 
 TICKS_PER_PLAN = SIM_HZ // AGENT_HZ
 
@@ -47,18 +49,21 @@ class ClosedLoop:
             if plan.control is not None:
                 control = plan.control
             else:
-                target = plan.route_target
-                if target is not None:
-                    target = reframe_waypoints(target[None], planned_at, world.ego)[0]
-                control = self.tracker.track(
-                    reframe_waypoints(plan.waypoints, planned_at, world.ego), world.ego, target
-                )
+                control = self._track(plan, planned_at, world.ego)
             self.last_control = control
             self.world = self.sim.step(control)
             if self.on_tick(self.world):
                 self.done = True
                 break
         return self.world
+
+    def _track(self, plan: Plan, planned_at: EgoState, ego: EgoState) -> Control:
+        """The tracker's control for `plan` made at `planned_at`, its points (the waypoints, then the
+        route target if any) moved into the frame of `ego` in one pass."""
+        if plan.route_target is None:
+            return self.tracker.track(reframe_waypoints(plan.waypoints, planned_at, ego), ego)
+        points = reframe_waypoints(np.vstack([plan.waypoints, plan.route_target]), planned_at, ego)
+        return self.tracker.track(points[:-1], ego, points[-1])
 
     def close(self) -> None:
         self.sim.close()

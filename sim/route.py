@@ -94,8 +94,8 @@ class Route:
         upcoming = self.commands[index:look]
         special = upcoming[upcoming != Command.LANE_FOLLOW]
         command = Command(int(special[0])) if len(special) else Command.LANE_FOLLOW
-        reached = self.target_indices[self.target_indices >= near]
-        ahead = int(reached[0]) if len(reached) else len(self.waypoints) - 1
+        targets = self.target_indices  # ascending, and always holding the last waypoint
+        ahead = int(targets[np.searchsorted(targets, near)])
         target = world_to_local(self.waypoints[ahead][None], xy[0], xy[1], yaw)[0]
         return target, command
 
