@@ -36,6 +36,7 @@ from agent.sparcad.checkpoint import Provenance, save_checkpoint  # noqa: E402
 from agent.sparcad.config import ModelConfig, get_config  # noqa: E402
 from agent.sparcad.inputs import observation_to_inputs  # noqa: E402
 from agent.sparcad.model import SparcAdModel  # noqa: E402
+from bench.machine import describe  # noqa: E402
 from sensors.radar import RADAR_FIELDS  # noqa: E402
 from sensors.rig import Rig  # noqa: E402
 from sim.types import Command, Observation  # noqa: E402
@@ -129,6 +130,7 @@ def main(argv: list[str] | None = None) -> None:
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(message)s", stream=sys.stdout)
     logging.getLogger("agent").setLevel(logging.ERROR)
+    logger.info("%s", describe())
     torch.set_num_threads(args.threads)
     peak = matmul_peak()
     logger.info(

@@ -22,6 +22,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from agent.registry import make_agent  # noqa: E402
+from bench.machine import describe  # noqa: E402
 from eval.cli import resolve_suite  # noqa: E402
 from eval.runner import RouteJob, run_route  # noqa: E402
 
@@ -54,6 +55,7 @@ def main() -> None:
     parser.add_argument("--route", default="smoke_cut_in", help="a route id of the smoke suite")
     parser.add_argument("--repeats", type=int, default=2)
     args = parser.parse_args()
+    print(describe())
     plain, recorded, sizes = [], [], []
     with tempfile.TemporaryDirectory() as work:
         for _ in range(args.repeats):

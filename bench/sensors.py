@@ -25,6 +25,7 @@ sys.path.insert(0, str(ROOT))
 
 import numpy as np  # noqa: E402
 
+from bench.machine import describe  # noqa: E402
 from sensors.observation import SensorSuite  # noqa: E402
 from sensors.rig import Rig  # noqa: E402
 from sensors.scenes import demo_map, demo_world  # noqa: E402
@@ -154,6 +155,7 @@ def main() -> None:
     parser.add_argument("--actors", type=int, default=50)
     args = parser.parse_args()
     logging.basicConfig(level=logging.INFO, format="%(message)s")
+    logger.info("%s", describe())
     intensity = 0.0 if args.weather == "clear" else 1.0
     world = demo_world(demo_map(), args.actors, seed=0, weather=Weather(WeatherKind(args.weather), intensity))
     suite = SensorSuite(Rig.default(), seed=0)

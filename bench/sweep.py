@@ -27,6 +27,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from agent.registry import make_agent  # noqa: E402
+from bench.machine import describe  # noqa: E402
 from eval.executors import LocalExecutor, RayExecutor  # noqa: E402
 from eval.runner import RouteJob, RouteOutcome, run_route, write_outcome  # noqa: E402
 from eval.sweep import sweep_jobs  # noqa: E402
@@ -80,6 +81,7 @@ def main() -> None:
     parser.add_argument("--routes", type=int, default=8)
     parser.add_argument("--no-ray", action="store_true", help="skip the Ray rows")
     args = parser.parse_args()
+    print(describe())
     n = args.routes
     rows: list[tuple[str, int, float, float]] = []
     one_off: list[str] = []

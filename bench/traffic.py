@@ -14,7 +14,9 @@ each time is the best of a few batches of ticks, so that other load on the machi
 from __future__ import annotations
 
 import argparse
+import sys
 import time
+from pathlib import Path
 
 import numpy as np
 from highway_env.road.road import Road
@@ -24,6 +26,9 @@ from sim.backends.base import PlacedActor, SpawnSpec, TrafficSpec
 from sim.backends.highway import HighwayEnvBackend, build_network
 from sim.roads import Section, corridor
 from sim.types import DT, EGO_LWH, ActorKind, EgoState
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+from bench.machine import describe  # noqa: E402
 
 LAYOUT = corridor("bench", (Section(3000.0),), lanes_forward=4, speed_limit=30.0)
 EGO_START = EgoState(5.0, -1.75, 0.0, 20.0)
@@ -153,6 +158,7 @@ def main() -> None:
     parser.add_argument("--ticks", type=int, default=200)
     parser.add_argument("--no-sumo", action="store_true", help="leave the SUMO backend out")
     args = parser.parse_args()
+    print(describe())
     sumo = not args.no_sumo
     if sumo:
         from sim.backends.sumo import SumoBackend
