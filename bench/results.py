@@ -7,6 +7,7 @@ need the collected dataset (`--data`): the episodes held out by the training spl
 and OUT/results.json; with `--readme`, replaces the block between the results markers in that file.
 
     python bench/results.py --suites dev10 base --out RESULTS [--data DATA] [--workers 2] [--readme README.md]
+        [--sparcad-checkpoint FILE] [--camera-only-checkpoint FILE]
 """
 
 from __future__ import annotations
@@ -19,7 +20,7 @@ import re
 import subprocess
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -177,6 +178,11 @@ def replace_block(readme: Path, block: str) -> None:
     readme.write_text(f"{head}{BEGIN}\n{block}\n{END}{tail}")
 
 
+def chosen_checkpoint(args: argparse.Namespace, run: AgentRun) -> Path:
+    """The checkpoint given by --<agent>-checkpoint (the shipped one by default)."""
+    return getattr(args, f"{run.agent.replace('-', '_')}_checkpoint")
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--suites", nargs="+", default=["dev10"], help="suites to drive (dev10, base, ...)")
@@ -193,9 +199,18 @@ def main(argv: list[str] | None = None) -> None:
         "--learned-suites", nargs="+", default=None, help="drive the learned agents on these suites only"
     )
     parser.add_argument("--readme", type=Path, default=None, help="rewrite the results block of this file")
+    for run in AGENTS:
+        if run.checkpoint is not None:
+            parser.add_argument(
+                f"--{run.agent}-checkpoint",
+                type=Path,
+                default=run.checkpoint,
+                help=f"the {run.agent} checkpoint to evaluate (default: the shipped one), e.g. a retrain's",
+            )
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(message)s")
-    runs = [a for a in AGENTS if a.agent in args.agents]
+    runs = [a if a.checkpoint is None else replace(a, checkpoint=chosen_checkpoint(args, a)) for a in AGENTS]
+    runs = [a for a in runs if a.agent in args.agents]
     unknown = sorted(set(args.agents) - {a.agent for a in AGENTS})
     if unknown:
         raise SystemExit(f"--agents: unknown {unknown}; allowed {[a.agent for a in AGENTS]}")
