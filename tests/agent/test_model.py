@@ -311,18 +311,29 @@ def test_fpn_upsampling_matches_interpolate(shape):
     torch.testing.assert_close(got, want, atol=0, rtol=0)
 
 
+def _float64(inputs):
+    """The same inputs with every floating-point tensor in float64."""
+    tensors = {f.name: getattr(inputs, f.name) for f in dataclasses.fields(inputs)}
+    floats = {k: v for k, v in tensors.items() if isinstance(v, torch.Tensor) and v.is_floating_point()}
+    return dataclasses.replace(inputs, **{k: v.double() for k, v in floats.items()})
+
+
 @pytest.mark.parametrize("radar", [True, False])
 def test_inference_matches_the_straightforward_reference(radar, monkeypatch):
     """The `small` agent's model over consecutive synthetic frames (temporal queues in use), against the same
     model with the straightforward forms of the fast paths: bilinear corners one by one, FPN upsampling by
-    F.interpolate, box-to-radar distances as a vector norm."""
+    F.interpolate, box-to-radar distances as a vector norm. In float64: in float32 the untrained forecast
+    layers amplify a one-ulp difference of a radar distance by about a thousand times, by an amount that
+    depends on the CPU's kernels; in float64 the two forms agree to within 1e-12 on any machine, so the
+    check is about the algorithm and can be tight."""
     cfg = small(radar)
     torch.manual_seed(0)
     model = SparcAdModel(cfg).eval()
     model.image_encoder.fold_batchnorm()
+    model.double()
     observations = [synthetic_observation(cfg, seed=i, timestamp=0.1 * i) for i in range(3)]
     inputs = [
-        observation_to_inputs(obs, cfg, ego_motion(5.0, 0.02, 0.1), i > 0, 0.1 if i else 0.0)
+        _float64(observation_to_inputs(obs, cfg, ego_motion(5.0, 0.02, 0.1), i > 0, 0.1 if i else 0.0))
         for i, obs in enumerate(observations)
     ]
 
@@ -344,13 +355,13 @@ def test_inference_matches_the_straightforward_reference(radar, monkeypatch):
             "polyline logits": (got.map.logits[-1], want.map.logits[-1]),
             "plans": (got.motion.plan_reg, want.motion.plan_reg),
             "plan scores": (got.motion.plan_cls, want.motion.plan_cls),
+            "forecasts": (got.motion.motion_reg, want.motion.motion_reg),
+            "forecast scores": (got.motion.motion_cls, want.motion.motion_cls),
         }
         for name, (a, b) in pairs.items():
-            torch.testing.assert_close(a, b, atol=1e-5, rtol=1e-6, msg=lambda m, name=name: f"{name}: {m}")
+            assert a.dtype == torch.float64, name
+            torch.testing.assert_close(a, b, atol=1e-10, rtol=1e-10, msg=lambda m, name=name: f"{name}: {m}")
         assert torch.equal(got.motion.agent_index, want.motion.agent_index)
-        # The untrained forecast layers amplify a one-ulp change of a radar distance about a hundredfold.
-        torch.testing.assert_close(got.motion.motion_reg, want.motion.motion_reg, atol=1e-4, rtol=1e-5)
-        torch.testing.assert_close(got.motion.motion_cls, want.motion.motion_cls, atol=1e-5, rtol=1e-6)
 
 
 @pytest.mark.parametrize(("radar", "separable"), [(True, True), (False, True), (True, False)])
