@@ -178,11 +178,6 @@ def replace_block(readme: Path, block: str) -> None:
     readme.write_text(f"{head}{BEGIN}\n{block}\n{END}{tail}")
 
 
-def chosen_checkpoint(args: argparse.Namespace, run: AgentRun) -> Path:
-    """The checkpoint given by --<agent>-checkpoint (the shipped one by default)."""
-    return getattr(args, f"{run.agent.replace('-', '_')}_checkpoint")
-
-
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--suites", nargs="+", default=["dev10"], help="suites to drive (dev10, base, ...)")
@@ -203,14 +198,20 @@ def main(argv: list[str] | None = None) -> None:
         if run.checkpoint is not None:
             parser.add_argument(
                 f"--{run.agent}-checkpoint",
+                dest=f"{run.agent} checkpoint",
+                metavar="FILE",
                 type=Path,
                 default=run.checkpoint,
                 help=f"the {run.agent} checkpoint to evaluate (default: the shipped one), e.g. a retrain's",
             )
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(message)s")
-    runs = [a if a.checkpoint is None else replace(a, checkpoint=chosen_checkpoint(args, a)) for a in AGENTS]
-    runs = [a for a in runs if a.agent in args.agents]
+    chosen = vars(args)
+    runs = [
+        a if a.checkpoint is None else replace(a, checkpoint=chosen[f"{a.agent} checkpoint"])
+        for a in AGENTS
+        if a.agent in args.agents
+    ]
     unknown = sorted(set(args.agents) - {a.agent for a in AGENTS})
     if unknown:
         raise SystemExit(f"--agents: unknown {unknown}; allowed {[a.agent for a in AGENTS]}")

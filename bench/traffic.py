@@ -22,13 +22,13 @@ import numpy as np
 from highway_env.road.road import Road
 from highway_env.vehicle.behavior import IDMVehicle
 
-from sim.backends.base import PlacedActor, SpawnSpec, TrafficSpec
-from sim.backends.highway import HighwayEnvBackend, build_network
-from sim.roads import Section, corridor
-from sim.types import DT, EGO_LWH, ActorKind, EgoState
-
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
 from bench.machine import describe  # noqa: E402
+from sim.backends.base import PlacedActor, SpawnSpec, TrafficSpec  # noqa: E402
+from sim.backends.highway import HighwayEnvBackend, build_network  # noqa: E402
+from sim.roads import Section, corridor  # noqa: E402
+from sim.types import DT, EGO_LWH, ActorKind, EgoState  # noqa: E402
 
 LAYOUT = corridor("bench", (Section(3000.0),), lanes_forward=4, speed_limit=30.0)
 EGO_START = EgoState(5.0, -1.75, 0.0, 20.0)

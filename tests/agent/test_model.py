@@ -323,9 +323,10 @@ def test_inference_matches_the_straightforward_reference(radar, monkeypatch):
     """The `small` agent's model over consecutive synthetic frames (temporal queues in use), against the same
     model with the straightforward forms of the fast paths: bilinear corners one by one, FPN upsampling by
     F.interpolate, box-to-radar distances as a vector norm. In float64: in float32 the untrained forecast
-    layers amplify a one-ulp difference of a radar distance by about a thousand times, by an amount that
-    depends on the CPU's kernels; in float64 the two forms agree to within 1e-12 on any machine, so the
-    check is about the algorithm and can be tight."""
+    layers amplify the rounding differences of the two forms by an amount that depends on the CPU's
+    kernels (1.4e-4 on forecasts of up to 420 on an AMD EPYC, past a 1e-4 tolerance that held on the
+    first machine); in float64 they differed by at most 3e-13 there, so the check is about the algorithm
+    and can be tight."""
     cfg = small(radar)
     torch.manual_seed(0)
     model = SparcAdModel(cfg).eval()
