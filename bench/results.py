@@ -1,5 +1,6 @@
 """The README's results: closed-loop Bench2Drive figures of every agent on the given suites, split by
-weather, and the open-loop metrics of the two shipped checkpoints on held-out episodes.
+weather, C+R against C paired by route (`eval.paired`), and the open-loop metrics of the two shipped
+checkpoints on held-out episodes.
 
 Each (suite, agent) pair is one `sparc-sim drive` run into OUT/<suite>/<agent> (a rerun resumes it, so an
 interrupted script loses at most the routes in flight). Open-loop metrics (`agent.sparcad.validation`)
@@ -30,6 +31,7 @@ sys.path.insert(0, str(ROOT))
 
 from agent.registry import make_agent  # noqa: E402
 from eval.cli import resolve_suite  # noqa: E402
+from eval.paired import paired_difference  # noqa: E402
 from eval.results import load_metric_info, load_records  # noqa: E402
 from eval.runner import RouteJob, plan_meta  # noqa: E402
 from eval.scoring import summarize  # noqa: E402
@@ -41,6 +43,7 @@ logger = logging.getLogger("bench.results")
 CHECKPOINTS = ROOT / "checkpoints"
 BEGIN, END = "<!-- results:begin -->", "<!-- results:end -->"
 WEATHER_GROUPS = ("clear", "rain", "fog", "night")
+PAIRED_GROUPS = ("all", "clear", "adverse", "rain", "fog", "night")
 VARIANT = re.compile(r"_(v\d+)$")
 
 
@@ -103,7 +106,28 @@ def closed_loop_row(run_dir: Path, spec: SuiteSpec, weathers: dict[str, str]) ->
         "routes": f"{summary.evaluated}/{summary.planned}",
         "DS_by_weather": {g: (float(np.mean(v)) if v else None) for g, v in by_group.items()},
         "DS_adverse": float(np.mean(adverse)) if adverse else None,
+        "DS_by_route": {r.route_id: r.driving_score for r in summary.routes if r.driving_score is not None},
     }
+
+
+def radar_against_camera(
+    radar: dict[str, float], camera: dict[str, float], weathers: dict[str, str]
+) -> dict[str, dict[str, float] | None]:
+    """C+R - C driving score paired by route, over all routes and per weather group (None where a
+    group has fewer than two routes)."""
+    out: dict[str, dict[str, float] | None] = {}
+    for group in PAIRED_GROUPS:
+        keep = {
+            r
+            for r, w in weathers.items()
+            if group == "all" or w == group or (group == "adverse" and w != "clear")
+        }
+        pick = {r: s for r, s in radar.items() if r in keep}
+        if len(pick.keys() & camera.keys()) < 2:
+            out[group] = None
+            continue
+        out[group] = vars(paired_difference(pick, camera))
+    return out
 
 
 def open_loop(checkpoint: Path, data: Path, sequences: int) -> dict[str, float]:
@@ -153,6 +177,21 @@ def markdown(results: dict, command: str) -> str:
                 + " |"
             )
         lines.append("")
+        paired = results.get("paired", {}).get(suite)
+        if paired:
+            lines += [
+                f"**{suite}** C+R - C driving score, paired by route (mean, 95 % t-interval over the routes)",
+                "",
+                "| routes | n | C+R - C | 95 % interval | C+R higher | C higher |",
+                "|---|---|---|---|---|---|",
+            ]
+            for group, d in paired.items():
+                if d is not None:
+                    interval = f"[{d['low']:.1f}, {d['high']:.1f}]"
+                    cells = [group, str(d["routes"]), f"{d['mean']:+.1f}", interval]
+                    cells += [str(d["first_higher"]), str(d["second_higher"])]
+                    lines.append("| " + " | ".join(cells) + " |")
+            lines.append("")
     if results.get("open_loop"):
         keys = [k for k in next(iter(results["open_loop"].values())) if k not in ("checkpoint", "frames")]
         lines += [
@@ -223,6 +262,7 @@ def main(argv: list[str] | None = None) -> None:
         "closed_loop": {},
         "weather_counts": {},
         "open_loop": {},
+        "paired": {},
     }
     for suite in args.suites:
         spec = resolve_suite(suite)
@@ -247,6 +287,11 @@ def main(argv: list[str] | None = None) -> None:
             row["checkpoint"] = checkpoint
             rows[run.label] = row
         results["closed_loop"][label] = rows
+        learned = {run.agent: rows[run.label]["DS_by_route"] for run in runs if run.label in rows}
+        if "sparcad" in learned and "camera-only" in learned:
+            results["paired"][label] = radar_against_camera(
+                learned["sparcad"], learned["camera-only"], weathers
+            )
     if args.data is not None:
         for run in runs:
             if run.checkpoint is None:
