@@ -106,6 +106,8 @@ def save_checkpoint(
 
 def _read(path: Path) -> tuple[bytes, dict[str, Any]]:
     """The file's bytes and its parsed safetensors header, with sizes checked."""
+    if path.is_dir():
+        raise CheckpointError(path, "file", "is a directory; give the .safetensors file in it")
     if not path.is_file():
         raise CheckpointError(path, "file", "not found")
     blob = path.read_bytes()

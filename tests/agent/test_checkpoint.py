@@ -72,8 +72,9 @@ def test_header_carries_config_provenance_anchors_and_version(saved):
     assert json.loads(meta["anchors"])["det"] == "det_head.bank.anchor"
 
 
-def test_missing_file(tmp_path):
+def test_missing_file_or_a_directory(tmp_path):
     assert "file: not found" in _error(tmp_path / "nope.safetensors")
+    assert "file: is a directory" in _error(tmp_path)
 
 
 @pytest.mark.parametrize("keep", [0, 5, 100, -200])
