@@ -26,6 +26,7 @@ import matplotlib.pyplot as plt  # noqa: E402 - after choosing the headless back
 import numpy as np  # noqa: E402
 
 from eval.infractions import INFRACTION_KEYS, RouteMeta  # noqa: E402
+from eval.paired import paired_difference  # noqa: E402
 from eval.results import RECORDS_DIR, load_metric_info  # noqa: E402
 from eval.scoring import SuiteSummary, summarize  # noqa: E402
 
@@ -212,6 +213,28 @@ def _summary_table(runs: Sequence[Run]) -> str:
     return f"<table><tr><th>metric</th>{head}</tr>{body}</table>"
 
 
+def _paired_table(runs: Sequence[Run]) -> str:
+    """Every later run against the first, driving score paired by route (`eval.paired`)."""
+    first = {rec["route_id"]: rec["scores"]["score_composed"] for rec in runs[0].records}
+    rows = []
+    for run in runs[1:]:
+        other = {rec["route_id"]: rec["scores"]["score_composed"] for rec in run.records}
+        if len(first.keys() & other.keys()) < 2:
+            continue
+        d = paired_difference(other, first)
+        cells = [run.name, str(d.routes), f"{d.mean:+.2f}", f"[{d.low:.2f}, {d.high:.2f}]"]
+        cells += [str(d.first_higher), str(d.second_higher)]
+        rows.append("<tr>" + "".join(f"<td>{html.escape(c)}</td>" for c in cells) + "</tr>")
+    if not rows:
+        return "<p>No later run shares two routes with the first.</p>"
+    base = html.escape(runs[0].name)
+    head = (
+        f"<tr><th>run</th><th>routes</th><th>DS - {base}</th><th>95 % interval</th>"
+        f"<th>run higher</th><th>{base} higher</th></tr>"
+    )
+    return f"<table>{head}{''.join(rows)}</table>"
+
+
 STYLE = (
     "body{font-family:sans-serif;margin:2em;max-width:1400px}table{border-collapse:collapse}"
     "td,th{border:1px solid #ccc;padding:3px 8px;text-align:right}td:first-child{text-align:left}"
@@ -232,6 +255,10 @@ def render_report(runs: Sequence[Run]) -> str:
         f"<h1>sparc-sim report</h1><p>Runs: {names}</p>",
         "<h2>Summary</h2>",
         _summary_table(runs),
+        f"<h2>Against {html.escape(runs[0].name)}, paired by route</h2>",
+        "<p>Mean difference of the driving scores on the routes both runs drove, with a 95 % Student-t"
+        " interval over those routes.</p>",
+        _paired_table(runs),
         "<h2>Abilities</h2>",
         _ability_bars(runs),
         "<h2>Driving score per route</h2>",

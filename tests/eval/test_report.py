@@ -58,10 +58,15 @@ def test_report_inlines_every_plot(tmp_path, capsys):
     page = Images()
     page.feed(out.read_text())
     # abilities, DS per route, DS per weather, one bird's-eye plot per route
-    assert len(page.sources) == 5 and page.tables == 1
+    # the summary and the paired table
+    assert len(page.sources) == 5 and page.tables == 2
     assert all(src.startswith("data:image/png;base64,") and len(src) > 1000 for src in page.sources)
     text = out.read_text()
     assert "expert" in text and "camera-only" in text and "http" not in text
+    # camera-only - expert by route: a 60 - 100 (a vehicle collision, x0.60), b 100 - 100; mean -20,
+    # sample sd 20 sqrt(2), t(0.975, 1 dof) = 12.7062 -> half width 12.7062 * 20 = 254.12.
+    row = ["camera-only", "2", "-20.00", "[-274.12, 234.12]", "0", "1"]
+    assert "".join(f"<td>{cell}</td>" for cell in row) in text
 
 
 @pytest.mark.skipif(shutil.which("chromium") is None, reason="needs Debian's chromium package")
