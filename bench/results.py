@@ -84,6 +84,17 @@ def weather_group(kind: str | WeatherKind) -> str:
     return value if value in WEATHER_GROUPS else "clear"
 
 
+def route_weathers(spec: SuiteSpec) -> dict[str, str]:
+    """The weather group of each route, by the name records give it (RouteScenario_<id>_rep0)."""
+    return {f"RouteScenario_{r.route_id}_rep0": weather_group(r.weather.kind) for r in spec.routes}
+
+
+def run_dir(out: Path, suite: str, run: AgentRun) -> Path:
+    """OUT/<suite>/<agent>, or <agent>_<checkpoint hash>: drive refuses to resume a directory another
+    checkpoint drove."""
+    return out / suite / (run.agent if run.checkpoint is None else f"{run.agent}_{file_hash(run.checkpoint)}")
+
+
 def closed_loop_row(run_dir: Path, spec: SuiteSpec, weathers: dict[str, str]) -> dict[str, object]:
     """The figures over the planned routes of `spec` in a run directory, with the metas the runner
     plans (the first junction of Traffic_Signs routes included), as `sparc-sim drive` summarises."""
@@ -270,8 +281,7 @@ def main(argv: list[str] | None = None) -> None:
         if args.variants and any(VARIANT.search(r.route_id) for r in spec.routes):
             routes = [r.route_id for r in spec.routes if VARIANT.search(r.route_id).group(1) in args.variants]
             spec = spec.model_copy(update={"routes": [r for r in spec.routes if r.route_id in routes]})
-        # Records name routes as the runner does: RouteScenario_<id>_rep0.
-        weathers = {f"RouteScenario_{r.route_id}_rep0": weather_group(r.weather.kind) for r in spec.routes}
+        weathers = route_weathers(spec)
         counts = {g: sum(1 for w in weathers.values() if w == g) for g in WEATHER_GROUPS}
         label = suite if routes is None else f"{suite} (variants {' '.join(args.variants)} of each type)"
         results["weather_counts"][label] = ", ".join(f"{g} {n}" for g, n in counts.items())
@@ -280,8 +290,7 @@ def main(argv: list[str] | None = None) -> None:
             if run.checkpoint is not None and args.learned_suites and suite not in args.learned_suites:
                 continue
             checkpoint = file_hash(run.checkpoint) if run.checkpoint else "-"
-            # One directory per checkpoint: drive refuses to resume a directory another one drove.
-            out = args.out / suite / (run.agent if run.checkpoint is None else f"{run.agent}_{checkpoint}")
+            out = run_dir(args.out, suite, run)
             drive(run, suite, out, args.workers, args.threads, routes)
             row = closed_loop_row(out, spec, weathers)
             row["checkpoint"] = checkpoint

@@ -1,0 +1,145 @@
+"""Several trainings of SpaRC-AD (C+R) and camera-only (C) on one suite: each replicate's driving scores,
+their mean and spread, and radar's effect with an interval that holds the training noise.
+
+A replicate is a C+R checkpoint and a C checkpoint trained the same way (same data, steps and seed).
+Per replicate the script gives both driving scores and C+R - C paired by route (`eval.paired`: the
+noise of the suite's choice of routes). Over the replicates it gives each model's mean and standard
+deviation and C+R - C with a Student-t interval over the replicates' differences, which is what the
+issue's "at least 10 DS above camera-only" can be judged on: one training per model cannot tell a
+radar effect from the difference between two trainings of the same recipe (docs/training.md).
+
+Each checkpoint is driven into OUT/<suite>/<agent>_<hash>, the directories `bench/results.py` uses, so
+the two scripts share runs and a rerun resumes. Writes OUT/replicates_<suite>.md and .json.
+
+    python bench/replicates.py --suite dev10 --out RESULTS --pair CR.safetensors C.safetensors
+        [--pair CR2.safetensors C2.safetensors ...] [--workers 2]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import statistics
+import sys
+import time
+from dataclasses import replace
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+from bench.results import AGENTS, closed_loop_row, drive, file_hash, route_weathers, run_dir  # noqa: E402
+from eval.cli import resolve_suite  # noqa: E402
+from eval.paired import paired_difference  # noqa: E402
+
+logger = logging.getLogger("bench.replicates")
+RADAR, CAMERA = (next(a for a in AGENTS if a.agent == name) for name in ("sparcad", "camera-only"))
+
+
+def _by_replicate(scores: list[float]) -> dict[str, float]:
+    return {str(i): s for i, s in enumerate(scores)}
+
+
+def _interval(d: dict) -> str:
+    return f"{d['mean']:+.2f} [{d['low']:.2f}, {d['high']:.2f}]"
+
+
+def markdown(suite: str, replicates: list[dict], overall: dict, command: str, date: str) -> str:
+    lines = [
+        f"Made by `{command}` ({date}).",
+        "",
+        f"**{suite}**, C+R against C, one row per replicate (C+R - C paired by route, 95 % interval)",
+        "",
+        "| replicate | C+R checkpoint | C checkpoint | C+R DS | C DS | C+R SR % | C SR % | C+R - C |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for i, r in enumerate(replicates, 1):
+        cells = [str(i), r["radar_checkpoint"], r["camera_checkpoint"]]
+        cells += [
+            f"{r['radar_DS']:.2f}",
+            f"{r['camera_DS']:.2f}",
+            f"{r['radar_SR']:.1f}",
+            f"{r['camera_SR']:.1f}",
+        ]
+        cells.append(_interval(r["paired_by_route"]))
+        lines.append("| " + " | ".join(cells) + " |")
+    lines.append("")
+    lines.append(
+        f"Over the {len(replicates)} replicates: C+R DS {overall['radar_mean']:.2f} (sd "
+        f"{overall['radar_sd']:.2f}), C DS {overall['camera_mean']:.2f} (sd {overall['camera_sd']:.2f}); "
+    )
+    if overall["paired_by_replicate"] is None:
+        lines[-1] += "C+R - C needs at least two replicates for an interval."
+    else:
+        lines[-1] += (
+            f"C+R - C {_interval(overall['paired_by_replicate'])} (95 % t-interval over the replicates)."
+        )
+    return "\n".join(lines) + "\n"
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--suite", default="dev10", help="suite to drive (dev10, base, a scenario file)")
+    parser.add_argument(
+        "--pair",
+        nargs=2,
+        action="append",
+        required=True,
+        type=Path,
+        metavar=("CR", "C"),
+        help="a C+R checkpoint and the C checkpoint trained with it (repeat for each replicate)",
+    )
+    parser.add_argument("--out", type=Path, required=True, help="results directory (reruns resume)")
+    parser.add_argument("--workers", type=int, default=1, help="routes at a time per drive")
+    parser.add_argument("--threads", type=int, default=1, help="torch CPU threads per worker")
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(message)s")
+    for path in (p for pair in args.pair for p in pair):
+        if not path.is_file():
+            raise SystemExit(f"--pair: {path}: no such checkpoint file")
+    spec = resolve_suite(args.suite)
+    weathers = route_weathers(spec)
+    replicates = []
+    for radar_path, camera_path in args.pair:
+        rows = {}
+        for run in (replace(RADAR, checkpoint=radar_path), replace(CAMERA, checkpoint=camera_path)):
+            out = run_dir(args.out, args.suite, run)
+            drive(run, args.suite, out, args.workers, args.threads, None)
+            rows[run.agent] = closed_loop_row(out, spec, weathers)
+        radar, camera = rows[RADAR.agent], rows[CAMERA.agent]
+        replicates.append(
+            {
+                "radar_checkpoint": file_hash(radar_path),
+                "camera_checkpoint": file_hash(camera_path),
+                "radar_DS": radar["DS"],
+                "camera_DS": camera["DS"],
+                "radar_SR": radar["SR"],
+                "camera_SR": camera["SR"],
+                "paired_by_route": vars(paired_difference(radar["DS_by_route"], camera["DS_by_route"])),
+            }
+        )
+    radar_ds = [r["radar_DS"] for r in replicates]
+    camera_ds = [r["camera_DS"] for r in replicates]
+    overall = {
+        "radar_mean": statistics.fmean(radar_ds),
+        "camera_mean": statistics.fmean(camera_ds),
+        "radar_sd": statistics.stdev(radar_ds) if len(radar_ds) > 1 else 0.0,
+        "camera_sd": statistics.stdev(camera_ds) if len(camera_ds) > 1 else 0.0,
+        "paired_by_replicate": None
+        if len(replicates) < 2
+        else vars(paired_difference(_by_replicate(radar_ds), _by_replicate(camera_ds))),
+    }
+    command = "python bench/replicates.py " + " ".join(argv if argv is not None else sys.argv[1:])
+    date = time.strftime("%Y-%m-%d")
+    text = markdown(args.suite, replicates, overall, command, date)
+    args.out.mkdir(parents=True, exist_ok=True)
+    stem = args.out / f"replicates_{Path(args.suite).stem}"
+    document = {"suite": args.suite, "date": date, "replicates": replicates, "overall": overall}
+    stem.with_suffix(".json").write_text(json.dumps(document, indent=1, sort_keys=True))
+    stem.with_suffix(".md").write_text(text)
+    print(text)
+
+
+if __name__ == "__main__":
+    main()
