@@ -31,14 +31,20 @@ sys.path.insert(0, str(ROOT))
 
 from bench.results import AGENTS, closed_loop_row, drive, file_hash, route_weathers, run_dir  # noqa: E402
 from eval.cli import resolve_suite  # noqa: E402
-from eval.paired import paired_difference  # noqa: E402
+from eval.paired import PairedDifference, paired_difference  # noqa: E402
 
-logger = logging.getLogger("bench.replicates")
 RADAR, CAMERA = (next(a for a in AGENTS if a.agent == name) for name in ("sparcad", "camera-only"))
 
 
 def _by_replicate(scores: list[float]) -> dict[str, float]:
     return {str(i): s for i, s in enumerate(scores)}
+
+
+def _paired(first: dict[str, float], second: dict[str, float], suite: str) -> PairedDifference:
+    try:
+        return paired_difference(first, second)
+    except ValueError as exc:
+        raise SystemExit(f"--suite {suite}: {exc}") from exc
 
 
 def _interval(d: dict) -> str:
@@ -116,7 +122,7 @@ def main(argv: list[str] | None = None) -> None:
                 "camera_DS": camera["DS"],
                 "radar_SR": radar["SR"],
                 "camera_SR": camera["SR"],
-                "paired_by_route": vars(paired_difference(radar["DS_by_route"], camera["DS_by_route"])),
+                "paired_by_route": vars(_paired(radar["DS_by_route"], camera["DS_by_route"], args.suite)),
             }
         )
     radar_ds = [r["radar_DS"] for r in replicates]
@@ -128,7 +134,7 @@ def main(argv: list[str] | None = None) -> None:
         "camera_sd": statistics.stdev(camera_ds) if len(camera_ds) > 1 else 0.0,
         "paired_by_replicate": None
         if len(replicates) < 2
-        else vars(paired_difference(_by_replicate(radar_ds), _by_replicate(camera_ds))),
+        else vars(_paired(_by_replicate(radar_ds), _by_replicate(camera_ds), args.suite)),
     }
     command = "python bench/replicates.py " + " ".join(argv if argv is not None else sys.argv[1:])
     date = time.strftime("%Y-%m-%d")
