@@ -31,7 +31,7 @@ sys.path.insert(0, str(ROOT))
 
 from bench.results import AGENTS, closed_loop_row, drive, file_hash, route_weathers, run_dir  # noqa: E402
 from eval.cli import resolve_suite  # noqa: E402
-from eval.paired import PairedDifference, paired_difference  # noqa: E402
+from eval.paired import PairedDifference, TooFewRoutes, paired_difference  # noqa: E402
 
 RADAR, CAMERA = (next(a for a in AGENTS if a.agent == name) for name in ("sparcad", "camera-only"))
 
@@ -43,7 +43,7 @@ def _by_replicate(scores: list[float]) -> dict[str, float]:
 def _paired(first: dict[str, float], second: dict[str, float], suite: str) -> PairedDifference:
     try:
         return paired_difference(first, second)
-    except ValueError as exc:
+    except TooFewRoutes as exc:
         raise SystemExit(f"--suite {suite}: {exc}") from exc
 
 

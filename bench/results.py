@@ -31,7 +31,7 @@ sys.path.insert(0, str(ROOT))
 
 from agent.registry import make_agent  # noqa: E402
 from eval.cli import resolve_suite  # noqa: E402
-from eval.paired import paired_difference  # noqa: E402
+from eval.paired import TooFewRoutes, paired_difference  # noqa: E402
 from eval.results import load_metric_info, load_records  # noqa: E402
 from eval.runner import RouteJob, plan_meta  # noqa: E402
 from eval.scoring import summarize  # noqa: E402
@@ -133,11 +133,10 @@ def radar_against_camera(
             for r, w in weathers.items()
             if group == "all" or w == group or (group == "adverse" and w != "clear")
         }
-        pick = {r: s for r, s in radar.items() if r in keep}
-        if len(pick.keys() & camera.keys()) < 2:
+        try:
+            out[group] = vars(paired_difference({r: s for r, s in radar.items() if r in keep}, camera))
+        except TooFewRoutes:
             out[group] = None
-            continue
-        out[group] = vars(paired_difference(pick, camera))
     return out
 
 

@@ -17,6 +17,10 @@ import numpy as np
 from scipy import stats
 
 
+class TooFewRoutes(ValueError):
+    """Fewer than two routes scored by both agents: no interval can be given."""
+
+
 @dataclass(frozen=True)
 class PairedDifference:
     """first - second over the routes both scored: `routes` of them, the mean difference with its
@@ -41,7 +45,7 @@ def paired_difference(
         raise ValueError(f"confidence must lie in (0, 1), got {confidence}")
     common = sorted(first.keys() & second.keys())
     if len(common) < 2:
-        raise ValueError(f"a paired difference needs two routes scored by both agents, got {len(common)}")
+        raise TooFewRoutes(f"a paired difference needs two routes scored by both agents, got {len(common)}")
     diff = np.array([first[r] - second[r] for r in common], dtype=float)
     mean = float(diff.mean())
     half = stats.t.ppf(0.5 + confidence / 2, len(diff) - 1) * diff.std(ddof=1) / math.sqrt(len(diff))

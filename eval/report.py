@@ -26,7 +26,7 @@ import matplotlib.pyplot as plt  # noqa: E402 - after choosing the headless back
 import numpy as np  # noqa: E402
 
 from eval.infractions import INFRACTION_KEYS, RouteMeta  # noqa: E402
-from eval.paired import paired_difference  # noqa: E402
+from eval.paired import TooFewRoutes, paired_difference  # noqa: E402
 from eval.results import RECORDS_DIR, load_metric_info  # noqa: E402
 from eval.scoring import SuiteSummary, summarize  # noqa: E402
 
@@ -166,6 +166,10 @@ def _by_route(run: Run) -> dict[str, dict[str, Any]]:
     return {rec["route_id"]: rec for rec in run.records}
 
 
+def _route_scores(run: Run) -> dict[str, float]:
+    return {route_id: rec["scores"]["score_composed"] for route_id, rec in _by_route(run).items()}
+
+
 def _route_plot(route_id: str, runs: Sequence[Run]) -> str:
     fig, ax = plt.subplots(figsize=(5.5, 4.0))
     for run in runs:
@@ -215,13 +219,13 @@ def _summary_table(runs: Sequence[Run]) -> str:
 
 def _paired_table(runs: Sequence[Run]) -> str:
     """Every later run against the first, driving score paired by route (`eval.paired`)."""
-    first = {rec["route_id"]: rec["scores"]["score_composed"] for rec in runs[0].records}
+    first = _route_scores(runs[0])
     rows = []
     for run in runs[1:]:
-        other = {rec["route_id"]: rec["scores"]["score_composed"] for rec in run.records}
-        if len(first.keys() & other.keys()) < 2:
+        try:
+            d = paired_difference(_route_scores(run), first)
+        except TooFewRoutes:
             continue
-        d = paired_difference(other, first)
         cells = [run.name, str(d.routes), f"{d.mean:+.2f}", f"[{d.low:.2f}, {d.high:.2f}]"]
         cells += [str(d.first_higher), str(d.second_higher)]
         rows.append("<tr>" + "".join(f"<td>{html.escape(c)}</td>" for c in cells) + "</tr>")
