@@ -75,18 +75,20 @@ class FrustumFusion(nn.Module):
         b, p, c = radar_feat.shape
         m, lv, h = self.num_cams, self.num_levels, self.heads
         grid, visible = project_points(radar_xyz, projection, image_wh)
-        visible = visible & radar_mask[:, None, :]
-        bi, mi, pi = visible.nonzero(as_tuple=True)
-        points, image = grid[bi, mi, pi], bi * m + mi
-        tokens = features.sample(image, points) + self.camera_embed[mi, None] + self.level_embed
+        # Flat indices of the visible (image, point) pairs and index_select: nonzero's order, without
+        # advanced indexing's cost.
+        pair = (visible & radar_mask[:, None, :]).view(-1).nonzero().squeeze(1)
+        image = pair // p
+        point = image // m * p + pair % p
+        points = grid.reshape(-1, 2).index_select(0, pair)
+        camera = self.camera_embed.index_select(0, image % m)[:, None]
+        tokens = features.sample(image, points) + camera + self.level_embed
         keys = torch.cat([tokens.view(-1, c), self.null_token.expand(b * p, c)]).view(-1, h, c // h)
-        segment = torch.cat(
-            [(bi * p + pi).repeat_interleave(lv), torch.arange(b * p, device=radar_feat.device)]
-        )
-        query = self.q(radar_feat).view(b * p, h, c // h)[segment]
+        segment = torch.cat([point.repeat_interleave(lv), torch.arange(b * p, device=radar_feat.device)])
+        query = self.q(radar_feat).view(b * p, h, c // h).index_select(0, segment)
         bias = keys.new_zeros(len(segment), h)
         fused = self.out(segment_attention(query, keys, keys, segment, bias, b * p).view(b, p, c))
         radar_feat = self.norm1(radar_feat + fused)
         radar_feat = self.norm2(self.ffn(radar_feat)) * radar_mask[..., None]
-        values = self.to_image(radar_feat[bi, pi]).view(-1, lv, c)
+        values = self.to_image(radar_feat.view(b * p, c).index_select(0, point)).view(-1, lv, c)
         return radar_feat, add_splat(features, values, image, points, inplace=not torch.is_grad_enabled())

@@ -113,9 +113,9 @@ def segment_attention(
     logits = (q * k).sum(-1) / math.sqrt(q.shape[-1]) + bias
     peak = logits.new_full((num_segments, logits.shape[1]), -math.inf)
     peak = peak.scatter_reduce(0, segment[:, None].expand_as(logits), logits.detach(), "amax")
-    e = (logits - peak[segment]).exp()
+    e = (logits - peak.index_select(0, segment)).exp()
     total = e.new_zeros(num_segments, e.shape[1]).index_add(0, segment, e)
-    weights = e / total[segment]
+    weights = e / total.index_select(0, segment)
     return v.new_zeros(num_segments, *v.shape[1:]).index_add(0, segment, weights[..., None] * v)
 
 
@@ -147,16 +147,18 @@ class RangeAdaptiveRadarAttention(nn.Module):
         distance: torch.Tensor,
     ) -> torch.Tensor:
         b, n, c = feat.shape
-        h = self.heads
-        bi, ni, pi = ((distance <= self.r_max) & radar_mask[:, None, :]).nonzero(as_tuple=True)
-        q = self.q(feat + embed).view(b, n, h, c // h)[bi, ni]
-        k = self.k(radar_feat).view(b, -1, h, c // h)[bi, pi]
-        v = self.v(radar_feat).view(b, -1, h, c // h)[bi, pi]
-        bias = -self.alpha[None] * (distance[bi, ni, pi] / self.r_max)[:, None]
-        segment = bi * n + ni
+        h, p = self.heads, distance.shape[-1]
+        # Flat indices and index_select: the same pairs in the same order as nonzero's (b, n, p) triples,
+        # with a fraction of advanced indexing's cost.
+        pair = ((distance <= self.r_max) & radar_mask[:, None, :]).view(-1).nonzero().squeeze(1)
+        segment = pair // p
+        point = segment // n * p + pair % p
+        q = self.q(feat + embed).view(b * n, h, c // h).index_select(0, segment)
+        k = self.k(radar_feat).view(b * p, h, c // h).index_select(0, point)
+        v = self.v(radar_feat).view(b * p, h, c // h).index_select(0, point)
+        bias = -self.alpha[None] * (distance.reshape(-1).index_select(0, pair) / self.r_max)[:, None]
         out = segment_attention(q, k, v, segment, bias, b * n).view(b, n, c)
-        has_points = torch.zeros(b * n, dtype=torch.bool, device=feat.device)
-        has_points[segment] = True
+        has_points = torch.zeros(b * n, dtype=torch.bool, device=feat.device).index_fill_(0, segment, True)
         attended = torch.where(has_points.view(b, n, 1), self.out(out), torch.zeros_like(feat))
         return self.norm(feat + attended)
 
@@ -175,16 +177,19 @@ def polyline_distance(
     lo = polylines.amin(dim=2)[:, :, None] - max_distance
     hi = polylines.amax(dim=2)[:, :, None] + max_distance
     near = ((points[:, None] >= lo) & (points[:, None] <= hi)).all(dim=-1)
-    bi, ni, pi = near.nonzero(as_tuple=True)
-    line, point = polylines[bi, ni], points[bi, pi]
+    b, n, k, _ = polylines.shape
+    p = points.shape[1]
+    pair = near.view(-1).nonzero().squeeze(1)
+    line_index = pair // p
+    line = polylines.reshape(b * n, k, 2).index_select(0, line_index)
+    point = points.reshape(b * p, 2).index_select(0, line_index // n * p + pair % p)
     ax, ay = line[:, :-1, 0], line[:, :-1, 1]
     abx, aby = line[:, 1:, 0] - ax, line[:, 1:, 1] - ay
     rx, ry = point[:, 0, None] - ax, point[:, 1, None] - ay
     t = ((rx * abx + ry * aby) / (abx * abx + aby * aby).clamp_min(1e-12)).clamp(0.0, 1.0)
     dx, dy = rx - t * abx, ry - t * aby
-    distance = points.new_full(near.shape, math.inf)
-    distance[bi, ni, pi] = (dx * dx + dy * dy).amin(dim=1).sqrt()
-    return distance
+    distance = points.new_full((b * n * p,), math.inf)
+    return distance.index_copy_(0, pair, (dx * dx + dy * dy).amin(dim=1).sqrt()).view(b, n, p)
 
 
 def project_points(

@@ -97,8 +97,10 @@ class SerializedAttentionBlock(nn.Module):
 
     def forward(self, x: torch.Tensor, perm: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
         b, p, c = x.shape
-        index = perm[..., None].expand(-1, -1, c)
-        xs = x.gather(1, index)
+        # Rows of the flattened (B * P, C) points in curve order: index_select and index_copy move whole
+        # rows where gather and scatter would index every element.
+        rows = (perm + torch.arange(b, device=x.device)[:, None] * p).flatten()
+        xs = x.reshape(b * p, c).index_select(0, rows).view(b, p, c)
         ms = mask.gather(1, perm)
         xs = xs + self.cpe_norm(self.cpe_proj(self.cpe_conv(xs.transpose(1, 2)).transpose(1, 2)))
         pad = -p % self.window
@@ -111,7 +113,7 @@ class SerializedAttentionBlock(nn.Module):
         xw = xw + self.attn(h, h, h, mask=mw)
         xw = xw + self.mlp(self.norm2(xw))
         xs = xw.view(b, -1, c)[:, :p] * ms[:, :p, None]
-        return torch.zeros_like(x).scatter(1, index, xs)
+        return x.new_empty(b * p, c).index_copy_(0, rows, xs.reshape(b * p, c)).view(b, p, c)
 
 
 class RadarEncoder(nn.Module):
