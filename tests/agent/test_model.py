@@ -68,6 +68,40 @@ def test_padding_points_do_not_change_the_result(cfg):
         )
 
 
+def test_radar_encoder_and_fusion_treat_each_sample_alone(cfg):
+    """A batch of two gives each sample what it gets alone: the flat row indices of the serialised blocks
+    and of the fusion's (image, point) pairs must not mix samples."""
+    inputs = synthetic_inputs(cfg, batch=2)
+    mask = inputs.radar_mask.clone()
+    mask[0, -5:] = False
+    torch.manual_seed(0)
+    enc = RadarEncoder(32, 4, 2, 16, 0.5, ("z", "hilbert"), 2).eval()
+    fusion = FrustumFusion(32, 4, 6, 4, 2).eval()
+    maps = [torch.randn(12, 32, -(-64 // s), -(-176 // s)) for s in (4, 8, 16, 32)]
+
+    def run(rows, images):
+        xyz = inputs.radar[rows, ..., :3]
+        with torch.no_grad():
+            feat = enc(inputs.radar[rows], mask[rows])
+            fused, enriched = fusion(
+                feat,
+                xyz,
+                mask[rows],
+                FeatureMaps([m[images] for m in maps]),
+                inputs.projection[rows],
+                inputs.image_wh,
+            )
+        return feat, fused, enriched.maps
+
+    batched = run(slice(0, 2), slice(0, 12))
+    for b in range(2):
+        alone = run(slice(b, b + 1), slice(6 * b, 6 * b + 6))
+        torch.testing.assert_close(batched[0][b : b + 1], alone[0])
+        torch.testing.assert_close(batched[1][b : b + 1], alone[1])
+        for got, want in zip(batched[2], alone[2], strict=True):
+            torch.testing.assert_close(got[6 * b : 6 * b + 6], want)
+
+
 @pytest.mark.parametrize("radar", [True, False])
 def test_model_output_shapes(radar):
     cfg = tiny_config(radar)
