@@ -9,10 +9,12 @@ issue's "at least 10 DS above camera-only" can be judged on: one training per mo
 radar effect from the difference between two trainings of the same recipe (docs/training.md).
 
 Each checkpoint is driven into OUT/<suite>/<agent>_<hash>, the directories `bench/results.py` uses, so
-the two scripts share runs and a rerun resumes. Writes OUT/replicates_<suite>.md and .json.
+the two scripts share runs and a rerun resumes. `--seed S` drives the suite's routes with other traffic
+and sensor noise (the runner's per-route seeds derive from it), into OUT/<suite>-seed<S>/. Writes
+OUT/replicates_<suite>[-seed<S>].md and .json.
 
     python bench/replicates.py --suite dev10 --out RESULTS --pair CR.safetensors C.safetensors
-        [--pair CR2.safetensors C2.safetensors ...] [--workers 2]
+        [--pair CR2.safetensors C2.safetensors ...] [--seed S] [--workers 2]
 """
 
 from __future__ import annotations
@@ -97,6 +99,7 @@ def main(argv: list[str] | None = None) -> None:
         help="a C+R checkpoint and the C checkpoint trained with it (repeat for each replicate)",
     )
     parser.add_argument("--out", type=Path, required=True, help="results directory (reruns resume)")
+    parser.add_argument("--seed", type=int, default=None, help="suite seed (default: the suite's own)")
     parser.add_argument("--workers", type=int, default=1, help="routes at a time per drive")
     parser.add_argument("--threads", type=int, default=1, help="torch CPU threads per worker")
     args = parser.parse_args(argv)
@@ -105,13 +108,20 @@ def main(argv: list[str] | None = None) -> None:
         if not path.is_file():
             raise SystemExit(f"--pair: {path}: no such checkpoint file")
     spec = resolve_suite(args.suite)
+    runs, label = args.suite, Path(args.suite).stem
+    if args.seed is not None:
+        if args.seed < 0:
+            raise SystemExit(f"--seed: {args.seed}: must be 0 or more")
+        spec = spec.model_copy(update={"seed": args.seed})
+        label += f"-seed{args.seed}"
+        runs = label
     weathers = route_weathers(spec)
     replicates = []
     for radar_path, camera_path in args.pair:
         rows = {}
         for run in (replace(RADAR, checkpoint=radar_path), replace(CAMERA, checkpoint=camera_path)):
-            out = run_dir(args.out, args.suite, run)
-            drive(run, args.suite, out, args.workers, args.threads, None)
+            out = run_dir(args.out, runs, run)
+            drive(run, args.suite, out, args.workers, args.threads, None, args.seed)
             rows[run.agent] = closed_loop_row(out, spec, weathers)
         radar, camera = rows[RADAR.agent], rows[CAMERA.agent]
         replicates.append(
@@ -138,10 +148,16 @@ def main(argv: list[str] | None = None) -> None:
     }
     command = "python bench/replicates.py " + " ".join(argv if argv is not None else sys.argv[1:])
     date = time.strftime("%Y-%m-%d")
-    text = markdown(args.suite, replicates, overall, command, date)
+    text = markdown(label, replicates, overall, command, date)
     args.out.mkdir(parents=True, exist_ok=True)
-    stem = args.out / f"replicates_{Path(args.suite).stem}"
-    document = {"suite": args.suite, "date": date, "replicates": replicates, "overall": overall}
+    stem = args.out / f"replicates_{label}"
+    document = {
+        "suite": args.suite,
+        "seed": spec.seed,
+        "date": date,
+        "replicates": replicates,
+        "overall": overall,
+    }
     stem.with_suffix(".json").write_text(json.dumps(document, indent=1, sort_keys=True))
     stem.with_suffix(".md").write_text(text)
     print(text)

@@ -67,9 +67,20 @@ def file_hash(path: Path) -> str:
     return hashlib.sha256(path.read_bytes()).hexdigest()[:12]
 
 
-def drive(run: AgentRun, suite: str, out: Path, workers: int, threads: int, routes: list[str] | None) -> None:
+def drive(
+    run: AgentRun,
+    suite: str,
+    out: Path,
+    workers: int,
+    threads: int,
+    routes: list[str] | None,
+    seed: int | None = None,
+) -> None:
+    """`sparc-sim drive` of one agent into `out` (which resumes), at the suite's seed unless `seed`."""
     command = [sys.executable, "-m", "eval.cli", "drive", "--agent", run.agent, "--suite", suite]
     command += ["--out", str(out), "--workers", str(workers), "--threads", str(threads)]
+    if seed is not None:
+        command += ["--seed", str(seed)]
     if routes is not None:
         command += ["--routes", ",".join(routes)]
     if run.checkpoint is not None:
