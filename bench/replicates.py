@@ -108,13 +108,13 @@ def main(argv: list[str] | None = None) -> None:
         if not path.is_file():
             raise SystemExit(f"--pair: {path}: no such checkpoint file")
     spec = resolve_suite(args.suite)
-    runs, label = args.suite, Path(args.suite).stem
+    label = Path(args.suite).stem
     if args.seed is not None:
         if args.seed < 0:
             raise SystemExit(f"--seed: {args.seed}: must be 0 or more")
         spec = spec.model_copy(update={"seed": args.seed})
         label += f"-seed{args.seed}"
-        runs = label
+    runs = args.suite if args.seed is None else label  # unseeded runs share results.py's directories
     weathers = route_weathers(spec)
     replicates = []
     for radar_path, camera_path in args.pair:

@@ -17,7 +17,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from agent.sparcad.ops import FFN, FeatureMaps, project_points, segment_attention
+from agent.sparcad.ops import FFN, FeatureMaps, pair_indices, project_points, segment_attention
 
 
 def add_splat(
@@ -75,11 +75,7 @@ class FrustumFusion(nn.Module):
         b, p, c = radar_feat.shape
         m, lv, h = self.num_cams, self.num_levels, self.heads
         grid, visible = project_points(radar_xyz, projection, image_wh)
-        # Flat indices of the visible (image, point) pairs and index_select: nonzero's order, without
-        # advanced indexing's cost.
-        pair = (visible & radar_mask[:, None, :]).view(-1).nonzero().squeeze(1)
-        image = pair // p
-        point = image // m * p + pair % p
+        pair, image, point = pair_indices(visible & radar_mask[:, None, :])
         points = grid.reshape(-1, 2).index_select(0, pair)
         camera = self.camera_embed.index_select(0, image % m)[:, None]
         tokens = features.sample(image, points) + camera + self.level_embed

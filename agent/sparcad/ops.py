@@ -97,6 +97,19 @@ class FFN(nn.Module):
         return x + self.net(x)
 
 
+def pair_indices(mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The True entries of mask (B, N, P) as flat indices: (pair, row, column), each (E,), with pair into
+    mask.view(-1), row = b * N + n into (B * N, ...) and column = b * P + p into (B * P, ...).
+
+    In nonzero's order (row-major), so sums over the pairs run as before; gathering with these and
+    `index_select` costs a fraction of advanced indexing with nonzero's (b, n, p) triples.
+    """
+    n, p = mask.shape[1:]
+    pair = mask.reshape(-1).nonzero().squeeze(1)
+    row = pair // p
+    return pair, row, row // n * p + pair % p
+
+
 def segment_attention(
     q: torch.Tensor,
     k: torch.Tensor,
@@ -148,11 +161,7 @@ class RangeAdaptiveRadarAttention(nn.Module):
     ) -> torch.Tensor:
         b, n, c = feat.shape
         h, p = self.heads, distance.shape[-1]
-        # Flat indices and index_select: the same pairs in the same order as nonzero's (b, n, p) triples,
-        # with a fraction of advanced indexing's cost.
-        pair = ((distance <= self.r_max) & radar_mask[:, None, :]).view(-1).nonzero().squeeze(1)
-        segment = pair // p
-        point = segment // n * p + pair % p
+        pair, segment, point = pair_indices((distance <= self.r_max) & radar_mask[:, None, :])
         q = self.q(feat + embed).view(b * n, h, c // h).index_select(0, segment)
         k = self.k(radar_feat).view(b * p, h, c // h).index_select(0, point)
         v = self.v(radar_feat).view(b * p, h, c // h).index_select(0, point)
@@ -179,10 +188,9 @@ def polyline_distance(
     near = ((points[:, None] >= lo) & (points[:, None] <= hi)).all(dim=-1)
     b, n, k, _ = polylines.shape
     p = points.shape[1]
-    pair = near.view(-1).nonzero().squeeze(1)
-    line_index = pair // p
+    pair, line_index, point_index = pair_indices(near)
     line = polylines.reshape(b * n, k, 2).index_select(0, line_index)
-    point = points.reshape(b * p, 2).index_select(0, line_index // n * p + pair % p)
+    point = points.reshape(b * p, 2).index_select(0, point_index)
     ax, ay = line[:, :-1, 0], line[:, :-1, 1]
     abx, aby = line[:, 1:, 0] - ax, line[:, 1:, 1] - ay
     rx, ry = point[:, 0, None] - ax, point[:, 1, None] - ay
