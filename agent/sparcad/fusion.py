@@ -23,25 +23,23 @@ from agent.sparcad.ops import FFN, FeatureMaps, pair_indices, project_points, se
 def add_splat(
     features: FeatureMaps,
     values: torch.Tensor,
-    image: torch.Tensor,
-    grid: torch.Tensor,
+    index: torch.Tensor,
+    weight: torch.Tensor,
     inplace: bool = False,
 ) -> FeatureMaps:
-    """The feature maps (all levels) plus values (V, L, C) splatted at grid_sample coordinates grid (V, 2)
-    of images image (V,), level by level.
+    """The feature maps (all levels) plus values (V, L, C) splatted at the corner rows index (V, L, 4) with
+    the bilinear weights weight (V, L, 4) that `FeatureMaps.corners` gives, level by level.
 
     The splat is the adjoint of bilinear sampling, normalised: each value spreads over its four
     neighbouring cells with the bilinear weights and each cell reached gets the weighted mean of what
     reached it; the rest of the maps is unchanged. Returns new maps, channels-last; with `inplace` (no
     autograd), features itself with the values added into its rows.
     """
-    index, weight = features.corners(image, grid)
-    index, weight = index.flatten(), weight.flatten()
     c = values.shape[-1]
-    cells, slot = torch.unique(index, return_inverse=True)
-    spread = values[:, :, None, :].expand(-1, -1, 4, -1).reshape(-1, c) * weight[:, None]
+    cells, slot = torch.unique(index.flatten(), return_inverse=True)
+    spread = (values[:, :, None, :] * weight[..., None]).view(-1, c)
     acc = values.new_zeros(len(cells), c).index_add(0, slot, spread)
-    total = values.new_zeros(len(cells)).index_add(0, slot, weight)
+    total = values.new_zeros(len(cells)).index_add(0, slot, weight.flatten())
     return features.add_rows(cells, acc / total.clamp_min(1e-6)[:, None], inplace)
 
 
@@ -76,9 +74,9 @@ class FrustumFusion(nn.Module):
         m, lv, h = self.num_cams, self.num_levels, self.heads
         grid, visible = project_points(radar_xyz, projection, image_wh)
         pair, image, point = pair_indices(visible & radar_mask[:, None, :])
-        points = grid.reshape(-1, 2).index_select(0, pair)
+        corners = features.corners(image, grid.reshape(-1, 2).index_select(0, pair))
         camera = self.camera_embed.index_select(0, image % m)[:, None]
-        tokens = features.sample(image, points) + camera + self.level_embed
+        tokens = features.sample_corners(*corners) + camera + self.level_embed
         keys = torch.cat([tokens.view(-1, c), self.null_token.expand(b * p, c)]).view(-1, h, c // h)
         segment = torch.cat([point.repeat_interleave(lv), torch.arange(b * p, device=radar_feat.device)])
         query = self.q(radar_feat).view(b * p, h, c // h).index_select(0, segment)
@@ -87,4 +85,4 @@ class FrustumFusion(nn.Module):
         radar_feat = self.norm1(radar_feat + fused)
         radar_feat = self.norm2(self.ffn(radar_feat)) * radar_mask[..., None]
         values = self.to_image(radar_feat.view(b * p, c).index_select(0, point)).view(-1, lv, c)
-        return radar_feat, add_splat(features, values, image, points, inplace=not torch.is_grad_enabled())
+        return radar_feat, add_splat(features, values, *corners, inplace=not torch.is_grad_enabled())

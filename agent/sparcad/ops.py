@@ -246,7 +246,6 @@ class FeatureMaps:
             c = maps[0].shape[1]
             rows = torch.cat([m.permute(0, 2, 3, 1).reshape(-1, c) for m in maps])
         self.rows = rows
-        self._tables: dict[int, torch.Tensor] = {}
 
     def with_rows(self, rows: torch.Tensor) -> FeatureMaps:
         """The same levels with the pixels of rows (R, C), the maps views of it (channels-last)."""
@@ -262,16 +261,7 @@ class FeatureMaps:
         if not inplace:
             return self.with_rows(self.rows.index_add(0, index, values))
         self.rows.index_add_(0, index, values)
-        self._tables.clear()
         return self.with_rows(self.rows)
-
-    def table(self, groups: int) -> torch.Tensor:
-        """The rows split into channel groups, (groups, R, C / groups), one contiguous table per group
-        (built on first use): the deformable aggregation weights each group separately."""
-        if groups not in self._tables:
-            r, c = self.rows.shape
-            self._tables[groups] = self.rows.view(r, groups, c // groups).transpose(0, 1).contiguous()
-        return self._tables[groups]
 
     def corners(self, image: torch.Tensor, grid: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Table rows (V, L, 4) and bilinear weights (V, L, 4) on every level of grid_sample coordinates
@@ -292,19 +282,29 @@ class FeatureMaps:
         self, index: torch.Tensor, weights: torch.Tensor, offsets: torch.Tensor | None
     ) -> torch.Tensor:
         """Sums of table rows index (E,) or (V, R) weighted per group by weights (groups, E) or
-        (groups, V, R); bags start at `offsets` (1-D index) or are the rows (2-D index). Returns (bags, C)."""
-        table = self.table(len(weights))
-        return torch.cat(
-            [
-                F.embedding_bag(index, group, offsets, mode="sum", per_sample_weights=w)
-                for group, w in zip(table, weights, strict=True)
-            ],
-            dim=1,
-        )
+        (groups, V, R); bags start at `offsets` (1-D index) or are the rows (2-D index). Returns (bags, C).
+
+        One `embedding_bag` over the rows viewed as (R * groups, C / groups), where row r's group g is
+        row r * groups + g: a bag per (group, bag), without a per-group copy of the table.
+        """
+        groups = len(weights)
+        r, c = self.rows.shape
+        table = self.rows.view(r * groups, c // groups)
+        group = torch.arange(groups, device=index.device).view(-1, *[1] * index.dim())
+        grouped = (index * groups + group).flatten(0, 1)  # (G * E,) or (G * V, R)
+        if offsets is not None:
+            offsets = (offsets + group * len(index)).flatten()
+        weights = weights.reshape(grouped.shape)
+        out = F.embedding_bag(grouped, table, offsets, mode="sum", per_sample_weights=weights)
+        bags = out.shape[0] // groups
+        return out.view(groups, bags, c // groups).transpose(0, 1).reshape(bags, c)
 
     def sample(self, image: torch.Tensor, grid: torch.Tensor) -> torch.Tensor:
         """Features (V, L, C) on every level at grid_sample coordinates grid (V, 2) in images image (V,)."""
-        index, weight = self.corners(image, grid)
+        return self.sample_corners(*self.corners(image, grid))
+
+    def sample_corners(self, index: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
+        """Features (V, L, C) from the corner rows and bilinear weights (V, L, 4) that `corners` gives."""
         v, lv = index.shape[:2]
         out = self.weighted_rows(index.view(v * lv, 4), weight.view(1, v * lv, 4), None)
         return out.view(v, lv, self.rows.shape[1])

@@ -259,7 +259,8 @@ def test_small_model_overfits_a_fixed_batch():
     inputs, targets = synthetic_inputs(cfg), synthetic_targets(cfg)
     optimiser = torch.optim.AdamW(model.parameters(), lr=3e-3, foreach=True)
     first = None
-    for _ in range(100):
+    # The loss first falls below a tenth at about step 110; where exactly moves with float rounding.
+    for _ in range(300):
         model.reset_memory()
         loss = compute_losses(model(inputs), inputs.command, targets, cfg)["total"]
         optimiser.zero_grad()

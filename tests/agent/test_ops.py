@@ -190,8 +190,9 @@ def test_splat_adds_the_mean_of_what_reaches_each_cell():
     features = FeatureMaps(base)
     grid = torch.rand(30, 2) * 1.8 - 0.9
     image = torch.randint(0, 2, (30,))
-    ones = add_splat(features, torch.ones(30, 2, 3), image, grid).maps
-    twos = add_splat(features, torch.full((30, 2, 3), 2.0), image, grid).maps
+    corners = features.corners(image, grid)
+    ones = add_splat(features, torch.ones(30, 2, 3), *corners).maps
+    twos = add_splat(features, torch.full((30, 2, 3), 2.0), *corners).maps
     for level in range(2):
         added = ones[level] - base[level]
         reached = added.abs() > 1e-6
@@ -244,9 +245,10 @@ def test_splat_in_place_equals_the_copy():
     grid = torch.rand(30, 2) * 1.8 - 0.9
     image = torch.randint(0, 2, (30,))
     values = torch.randn(30, 2, 3)
-    copied = add_splat(FeatureMaps(base), values, image, grid)
+    corners = FeatureMaps(base).corners(image, grid)
+    copied = add_splat(FeatureMaps(base), values, *corners)
     features = FeatureMaps(base)
-    in_place = add_splat(features, values, image, grid, inplace=True)
+    in_place = add_splat(features, values, *corners, inplace=True)
     assert in_place.rows is features.rows
     for a, b in zip(in_place.maps, copied.maps, strict=True):
         assert torch.equal(a, b)
