@@ -14,7 +14,7 @@ and yaw rate (`ego_motion`), the only ego motion an Observation carries; trainin
 
 from __future__ import annotations
 
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, fields, replace
 
 import numpy as np
 import torch
@@ -162,6 +162,19 @@ def observation_to_inputs(
         prev2cur=torch.from_numpy(prev2cur).float()[None],
         dt=torch.tensor([dt], dtype=torch.float32),
         ego_status=torch.tensor([ego_status_vector(obs.speed, obs.imu)], dtype=torch.float32),
+    )
+
+
+def without_radar(inputs: Inputs) -> Inputs:
+    """The inputs with every sample's radar replaced by the one masked placeholder point that an
+    Observation without radar returns gives (an ablation: a radar model that sees no radar)."""
+    if inputs.radar is None or inputs.radar_mask is None:
+        raise ValueError("these inputs carry no radar to take away (made for a camera-only model)")
+    b = inputs.radar.shape[0]
+    return replace(
+        inputs,
+        radar=inputs.radar.new_zeros(b, 1, len(RADAR_FEATURES)),
+        radar_mask=inputs.radar_mask.new_zeros(b, 1),
     )
 
 

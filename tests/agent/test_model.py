@@ -15,7 +15,7 @@ from agent.sparcad.backbone import FPN, DepthHead, ResNet, add_upsampled
 from agent.sparcad.config import paper, small
 from agent.sparcad.det_head import DetectionHead, decode_boxes, encode_boxes, warp_boxes
 from agent.sparcad.fusion import FrustumFusion
-from agent.sparcad.inputs import COMMAND_INDEX, ego_motion, observation_to_inputs
+from agent.sparcad.inputs import COMMAND_INDEX, ego_motion, observation_to_inputs, without_radar
 from agent.sparcad.losses import compute_losses
 from agent.sparcad.map_head import warp_polylines
 from agent.sparcad.model import SparcAdModel
@@ -157,6 +157,19 @@ def test_radar_off_never_touches_radar():
     model.decode(model(inputs), inputs.command)
     obs = dataclasses.replace(synthetic_observation(cfg), radar_points=Poison(), radar_fields=Poison())
     assert observation_to_inputs(obs, cfg, np.eye(4), False, 0.0).radar is None
+
+
+def test_without_radar_equals_an_observation_with_no_radar_points():
+    cfg = tiny_config(True)
+    obs = synthetic_observation(cfg)
+    assert len(obs.radar_points) > 0
+    empty = dataclasses.replace(obs, radar_points=np.zeros((0, len(obs.radar_fields))))
+    taken_away = without_radar(observation_to_inputs(obs, cfg, np.eye(4), False, 0.0))
+    never_had = observation_to_inputs(empty, cfg, np.eye(4), False, 0.0)
+    for f in dataclasses.fields(taken_away):
+        assert torch.equal(getattr(taken_away, f.name), getattr(never_had, f.name)), f.name
+    with pytest.raises(ValueError, match="no radar"):
+        without_radar(synthetic_inputs(tiny_config(False)))
 
 
 def test_radar_changes_the_plan():
