@@ -84,6 +84,12 @@ def _progress(outcomes: Iterable, total: int) -> Iterable:
         yield outcome
 
 
+def _check_seed(seed: int | None) -> None:
+    """Seeds feed numpy's SeedSequence, which takes non-negative integers only."""
+    if seed is not None and seed < 0:
+        raise UsageError(f"--seed is {seed}: must be at least 0")
+
+
 def cmd_drive(args: argparse.Namespace) -> int:
     from eval.results import format_summary
     from eval.runner import RouteJob, run_suite
@@ -92,6 +98,7 @@ def cmd_drive(args: argparse.Namespace) -> int:
     specs = _route_filter(suite, args.routes)
     if args.threads is not None and args.threads < 1:
         raise UsageError("--threads must be at least 1")
+    _check_seed(args.seed)
     make_agent(args.agent, args.checkpoint)  # fail fast on a bad agent or checkpoint
     executor = _executor(args)
     factory = functools.partial(make_agent, args.agent, args.checkpoint, args.threads)
@@ -206,6 +213,7 @@ def cmd_collect(args: argparse.Namespace) -> int:
         raise UsageError(f"--suite {args.suite}: collection uses the randomised 'train' suite only")
     if args.episodes < 1:
         raise UsageError("--episodes must be at least 1")
+    _check_seed(args.seed)
     manifest = collect(
         Path(args.out),
         args.episodes,

@@ -102,6 +102,8 @@ class TrainConfig:
                     f"--{name.replace('_', '-')} is {value}: must be a non-negative multiple of "
                     f"--sequence-length ({self.sequence_length})"
                 )
+        if self.seed < 0:
+            raise TrainError(f"--seed is {self.seed}: must be at least 0")
         if self.stage1_steps + self.stage2_steps == 0:
             raise TrainError("--stage1-steps and --stage2-steps are both 0: nothing to train")
         if self.validation_length < 2:

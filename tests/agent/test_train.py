@@ -134,6 +134,8 @@ def test_bad_settings_are_one_line_errors(tmp_path, capsys):
         TrainConfig(data="x", stage1_steps=3, sequence_length=2)
     with pytest.raises(TrainError, match="--validation-fraction"):
         TrainConfig(data="x", validation_fraction=1.0)
+    with pytest.raises(TrainError, match="--seed is -1: must be at least 0"):
+        TrainConfig(data="x", seed=-1)
     (tmp_path / "empty").mkdir()
     code = main(["train", "--data", str(tmp_path / "empty"), "--out", str(tmp_path / "run")])
     err = capsys.readouterr().err.strip()

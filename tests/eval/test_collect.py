@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 
 from agent.data import EpisodeLog
+from eval.cli import main
 from eval.collect import collect, collect_episode
 from scenarios.library import build
 from scenarios.randomize import TRAIN_SEED_BASE, random_variant
@@ -54,3 +55,18 @@ def test_corrupt_episode_is_named(tmp_path):
     path.write_bytes(b"not a zip")
     with pytest.raises(ValueError, match="bad.npz"):
         EpisodeLog.load(path)
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["--episodes", "0"], "--episodes must be at least 1"),
+        (["--seed", "-3"], "--seed is -3: must be at least 0"),
+    ],
+)
+def test_bad_collect_arguments_are_one_line_errors_and_write_nothing(tmp_path, capsys, args, message):
+    out = tmp_path / "data"
+    assert main(["collect", "--suite", "train", "--episodes", "1", "--out", str(out), *args]) == 2
+    err = capsys.readouterr().err.strip()
+    assert message in err and "\n" not in err
+    assert not out.exists()

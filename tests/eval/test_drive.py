@@ -83,6 +83,7 @@ def test_stop_agent_scores_near_zero_and_fail_under_exits_3(tmp_path, capsys):
         (["--agent", "expert", "--suite", "nowhere"], "no such suite"),
         (["--agent", "expert", *SMOKE, "--routes", "r9"], "unknown route id r9"),
         (["--agent", "os:NoSuchClass", *SMOKE], "has no class"),
+        (["--agent", "stop", *SMOKE, "--seed", "-1"], "--seed is -1: must be at least 0"),
     ],
 )
 def test_bad_input_is_one_line_and_exit_2(args, fragment, tmp_path, capsys):
