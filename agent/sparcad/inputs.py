@@ -166,8 +166,8 @@ def observation_to_inputs(
 
 
 def without_radar(inputs: Inputs) -> Inputs:
-    """The inputs with every sample's radar replaced by the one masked placeholder point that an
-    Observation without radar returns gives (an ablation: a radar model that sees no radar)."""
+    """The inputs with every sample's radar replaced by the one masked placeholder point that
+    `observation_to_inputs` makes when no radar returns (an ablation: a radar model that sees no radar)."""
     if inputs.radar is None or inputs.radar_mask is None:
         raise ValueError("these inputs carry no radar to take away (made for a camera-only model)")
     b = inputs.radar.shape[0]
