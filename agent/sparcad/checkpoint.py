@@ -115,6 +115,10 @@ def _read(path: Path) -> tuple[bytes, dict[str, Any]]:
         raise CheckpointError(
             path, "file", f"truncated: {len(blob)} bytes, not even the 8-byte header length"
         )
+    if blob[8:9] != b"{":  # a safetensors header is a JSON object: a pickle or other format fails here
+        raise CheckpointError(
+            path, "header", "not a safetensors file (no JSON header after the 8-byte length)"
+        )
     header_len = struct.unpack("<Q", blob[:8])[0]
     if 8 + header_len > len(blob):
         raise CheckpointError(

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import pickle
 import struct
 
 import pytest
@@ -88,8 +89,11 @@ def test_truncated_file(saved, tmp_path, keep):
 
 def test_not_a_safetensors_file(tmp_path):
     junk = tmp_path / "junk.safetensors"
-    junk.write_bytes(struct.pack("<Q", 10) + b"not json!!" + b"\0" * 20)
+    junk.write_bytes(struct.pack("<Q", 10) + b"{not json}" + b"\0" * 20)
     assert "header: not valid JSON" in _error(junk)
+    pickled = tmp_path / "pickled.safetensors"
+    pickled.write_bytes(pickle.dumps({"weight": [1.0, 2.0]}))
+    assert "header: not a safetensors file" in _error(pickled)
 
 
 def test_wrong_shape(saved, tmp_path):
@@ -157,8 +161,6 @@ def test_corrupted_tensor_data(saved, tmp_path):
 
 
 def test_loading_never_unpickles(saved, monkeypatch):
-    import pickle
-
     def refuse(*args, **kwargs):
         raise AssertionError("unpickling")
 
