@@ -146,11 +146,10 @@ def observation_to_inputs(
     radar = radar_mask = None
     if cfg.radar:
         points = radar_array(obs, cfg.radar_max_points)
-        radar_mask = torch.ones(1, len(points), dtype=torch.bool)
-        if len(points) == 0:  # one masked placeholder keeps every radar tensor non-empty
-            points = np.zeros((1, len(RADAR_FEATURES)), dtype=np.float32)
-            radar_mask = torch.zeros(1, 1, dtype=torch.bool)
-        radar = torch.from_numpy(points)[None]
+        if len(points):
+            radar, radar_mask = torch.from_numpy(points)[None], torch.ones(1, len(points), dtype=torch.bool)
+        else:
+            radar, radar_mask = no_radar(1)
     return Inputs(
         images=images[None],
         intrinsics=torch.from_numpy(intrinsics).float()[None],
@@ -165,17 +164,19 @@ def observation_to_inputs(
     )
 
 
+def no_radar(batch: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Radar (batch, 1, 7) and mask (batch, 1) for samples without radar returns: one masked placeholder
+    point keeps every radar tensor non-empty."""
+    return torch.zeros(batch, 1, len(RADAR_FEATURES)), torch.zeros(batch, 1, dtype=torch.bool)
+
+
 def without_radar(inputs: Inputs) -> Inputs:
-    """The inputs with every sample's radar replaced by the one masked placeholder point that
-    `observation_to_inputs` makes when no radar returns (an ablation: a radar model that sees no radar)."""
+    """The inputs with every sample's radar replaced by the placeholder of `no_radar`, as when no radar
+    returns (an ablation: a radar model that sees no radar)."""
     if inputs.radar is None or inputs.radar_mask is None:
         raise ValueError("these inputs carry no radar to take away (made for a camera-only model)")
-    b = inputs.radar.shape[0]
-    return replace(
-        inputs,
-        radar=inputs.radar.new_zeros(b, 1, len(RADAR_FEATURES)),
-        radar_mask=inputs.radar_mask.new_zeros(b, 1),
-    )
+    radar, radar_mask = no_radar(inputs.radar.shape[0])
+    return replace(inputs, radar=radar.to(inputs.radar.device), radar_mask=radar_mask.to(inputs.radar.device))
 
 
 def ego_status_vector(speed: float, imu: np.ndarray) -> list[float]:
