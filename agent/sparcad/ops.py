@@ -299,12 +299,9 @@ class FeatureMaps:
         bags = out.shape[0] // groups
         return out.view(groups, bags, c // groups).transpose(0, 1).reshape(bags, c)
 
-    def sample(self, image: torch.Tensor, grid: torch.Tensor) -> torch.Tensor:
-        """Features (V, L, C) on every level at grid_sample coordinates grid (V, 2) in images image (V,)."""
-        return self.sample_corners(*self.corners(image, grid))
-
     def sample_corners(self, index: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
-        """Features (V, L, C) from the corner rows and bilinear weights (V, L, 4) that `corners` gives."""
+        """Features (V, L, C) on every level, from the corner rows and bilinear weights (V, L, 4) that
+        `corners` gives for grid_sample coordinates in given images."""
         v, lv = index.shape[:2]
         out = self.weighted_rows(index.view(v * lv, 4), weight.view(1, v * lv, 4), None)
         return out.view(v, lv, self.rows.shape[1])

@@ -137,7 +137,8 @@ def test_feature_sampling_matches_grid_sample():
     maps = [torch.randn(3, 8, 5, 9), torch.randn(3, 8, 3, 4)]
     grid = torch.rand(20, 2) * 2.4 - 1.2  # some outside the image: zero padding
     image = torch.randint(0, 3, (20,))
-    sampled = FeatureMaps(maps).sample(image, grid)
+    features = FeatureMaps(maps)
+    sampled = features.sample_corners(*features.corners(image, grid))
     for level, fmap in enumerate(maps):
         want = F.grid_sample(fmap[image], grid[:, None, None], align_corners=False)[:, :, 0, 0]
         torch.testing.assert_close(sampled[:, level], want)
