@@ -40,9 +40,7 @@ from agent.sparcad.inputs import without_radar  # noqa: E402
 from agent.sparcad.model import SparcAdModel  # noqa: E402
 from agent.sparcad.train import TrainConfig  # noqa: E402
 from agent.sparcad.validation import VALIDATION_SEED, validate  # noqa: E402
-from bench.results import CHECKPOINTS, AgentRun, closed_loop_row, drive, file_hash, route_weathers  # noqa: E402
-from eval.cli import resolve_suite  # noqa: E402
-from eval.paired import TooFewRoutes, paired_difference  # noqa: E402
+from bench.results import CHECKPOINTS, AgentRun, drive_against, file_hash  # noqa: E402
 from sim.types import Observation, Plan  # noqa: E402
 
 logger = logging.getLogger("bench.radar_ablation")
@@ -148,14 +146,9 @@ def main(argv: list[str] | None = None) -> None:
     )
     if args.suite:
         run = AgentRun("C+R, radar taken away", "bench.radar_ablation:RadarBlindAgent", args.checkpoint)
-        drive(run, args.suite, args.out, args.workers, args.threads, None)
-        spec = resolve_suite(args.suite)
-        weathers = route_weathers(spec)
-        blind, seeing = (closed_loop_row(d, spec, weathers) for d in (args.out, args.with_radar))
-        try:
-            diff = paired_difference(blind["DS_by_route"], seeing["DS_by_route"])
-        except TooFewRoutes as exc:
-            raise SystemExit(f"--with-radar {args.with_radar}: {exc}") from exc
+        blind, seeing, diff = drive_against(
+            run, args.suite, args.out, args.with_radar, args.workers, args.threads
+        )
         logger.info(
             "%s closed loop: DS %.2f (SR %.1f %%) without radar, %.2f (SR %.1f %%) with it; without - with, "
             "paired by route: %+.2f [%.2f, %.2f] over %d routes",

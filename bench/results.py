@@ -31,7 +31,7 @@ sys.path.insert(0, str(ROOT))
 
 from agent.registry import make_agent  # noqa: E402
 from eval.cli import resolve_suite  # noqa: E402
-from eval.paired import TooFewRoutes, paired_difference  # noqa: E402
+from eval.paired import PairedDifference, TooFewRoutes, paired_difference  # noqa: E402
 from eval.results import load_metric_info, load_records  # noqa: E402
 from eval.runner import RouteJob, plan_meta  # noqa: E402
 from eval.scoring import summarize  # noqa: E402
@@ -130,6 +130,22 @@ def closed_loop_row(run_dir: Path, spec: SuiteSpec, weathers: dict[str, str]) ->
         "DS_adverse": float(np.mean(adverse)) if adverse else None,
         "DS_by_route": {r.route_id: r.driving_score for r in summary.routes if r.driving_score is not None},
     }
+
+
+def drive_against(
+    run: AgentRun, suite: str, out: Path, baseline: Path, workers: int, threads: int
+) -> tuple[dict[str, object], dict[str, object], PairedDifference]:
+    """Drive `run` on `suite` into `out` (which resumes) and pair its driving score by route against the
+    run directory `baseline` of the same suite: (run's row, baseline's row, run - baseline)."""
+    drive(run, suite, out, workers, threads, None)
+    spec = resolve_suite(suite)
+    weathers = route_weathers(spec)
+    row, baseline_row = (closed_loop_row(d, spec, weathers) for d in (out, baseline))
+    try:
+        diff = paired_difference(row["DS_by_route"], baseline_row["DS_by_route"])
+    except TooFewRoutes as exc:
+        raise SystemExit(f"{baseline}: {exc}") from exc
+    return row, baseline_row, diff
 
 
 def radar_against_camera(

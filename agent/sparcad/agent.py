@@ -57,6 +57,7 @@ class SparcAdAgent:
 
     privileged = False
     uses_sensors = True
+    rescores_plans = True  # SparseDrive's collision-aware rescoring of the plan modes (model.decode)
 
     def __init__(self, checkpoint: str | Path | None, radar: bool | None = None, device: str = "cpu") -> None:
         if device == "auto":
@@ -109,7 +110,7 @@ class SparcAdAgent:
                 prev2cur = ego_motion((speed + last_speed) / 2, (yaw_rate + last_yaw_rate) / 2, dt)
         inputs = observation_to_inputs(obs, self.config, prev2cur, continues, dt).to(self.device)
         with torch.inference_mode():
-            prediction = self.model.decode(self.model(inputs), inputs.command)[0]
+            prediction = self.model.decode(self.model(inputs), inputs.command, self.rescores_plans)[0]
         self._last = (float(obs.timestamp), speed, yaw_rate)
         return Plan(
             waypoints=prediction.waypoints,

@@ -136,8 +136,12 @@ class SparcAdModel(nn.Module):
         return ModelOutput(det=det, map=map_out, motion=motion, depth=depth)
 
     @torch.no_grad()
-    def decode(self, outputs: ModelOutput, command: torch.Tensor) -> list[Prediction]:
-        """Plans for each sample's command (after collision rescoring), boxes, forecasts and polylines."""
+    def decode(self, outputs: ModelOutput, command: torch.Tensor, rescore: bool = True) -> list[Prediction]:
+        """Plans for each sample's command (after collision rescoring), boxes, forecasts and polylines.
+
+        rescore False chooses each plan by the planner's mode scores alone, without SparseDrive's
+        collision-aware rescoring (an ablation: `bench/rescoring.py`); plan_scores are then those scores.
+        """
         cfg = self.cfg
         motion = outputs.motion
         if motion is None:
@@ -146,7 +150,11 @@ class SparcAdModel(nn.Module):
         index = motion.agent_index
         agent_boxes = outputs.det.anchors[-1].gather(1, index[..., None].expand(-1, -1, 11))
         agent_score, agent_kind = det_score.gather(1, index), det_kind.gather(1, index)
-        plan_scores = rescore_plans(motion, agent_boxes, agent_score, cfg.score_threshold)
+        plan_scores = (
+            rescore_plans(motion, agent_boxes, agent_score, cfg.score_threshold)
+            if rescore
+            else motion.plan_cls.sigmoid()
+        )
         batch = torch.arange(len(command), device=command.device)
         best = plan_scores[batch, command].argmax(dim=-1)
         waypoints = motion.plan_reg[batch, command, best]

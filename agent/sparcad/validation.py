@@ -15,13 +15,14 @@ from typing import TYPE_CHECKING
 import numpy as np
 import torch
 
-from agent.sparcad.dataset import PLAN_TICKS, SequenceRenderer, SequenceSampler, relative_pose
+from agent.sparcad.dataset import PLAN_TICKS, FutureBoxes, SequenceRenderer, SequenceSampler, relative_pose
 from agent.sparcad.det_head import VX, VY, X, Y
 from agent.sparcad.losses import compute_losses
 from agent.sparcad.model import ModelOutput, SparcAdModel
 from eval.openloop import (
     DetectionFrame,
     MapFrame,
+    PlanningMetrics,
     detection_metrics,
     map_metrics,
     planning_metrics,
@@ -51,6 +52,24 @@ def _map(outputs: ModelOutput, points: int) -> MapFrame:
     score, kind = outputs.map.logits[-1][0].sigmoid().max(dim=-1)
     polylines = outputs.map.anchors[-1][0].view(-1, points, 2)
     return MapFrame(points=polylines.double().numpy(), kind=kind.numpy(), score=score.double().numpy())
+
+
+def plan_metrics(
+    plans: list[np.ndarray], truths: list[np.ndarray], futures: list[FutureBoxes]
+) -> PlanningMetrics:
+    """Open-loop L2 and collision rate of the plans (S of them, (T, 2) each) against the expert's
+    future (S, (T, 2)) and the agents' future boxes of each sample, with the ego's box."""
+    return planning_metrics(
+        np.array(plans),
+        np.array(truths),
+        np.ones((len(plans), len(plans[0])), dtype=bool),
+        [f.centres for f in futures],
+        [f.yaw for f in futures],
+        [f.size for f in futures],
+        [f.mask for f in futures],
+        ego_size=(EGO_LWH[0], EGO_LWH[1]),
+        ego_centre_offset=EGO_REAR_AXLE_TO_CENTRE,
+    )
 
 
 @torch.no_grad()
@@ -115,17 +134,7 @@ def validate(
         "frames": float(loss_count),
     }
     if with_motion and plans:
-        planning = planning_metrics(
-            np.array(plans),
-            np.array(truths),
-            np.ones((len(plans), model_cfg.plan_steps), dtype=bool),
-            [f.centres for f in futures],
-            [f.yaw for f in futures],
-            [f.size for f in futures],
-            [f.mask for f in futures],
-            ego_size=(EGO_LWH[0], EGO_LWH[1]),
-            ego_centre_offset=EGO_REAR_AXLE_TO_CENTRE,
-        )
+        planning = plan_metrics(plans, truths, futures)
         for horizon, value in planning.l2.items():
             metrics[f"plan_L2_{horizon:g}s"] = float(value)
         for horizon, value in planning.collision.items():

@@ -324,6 +324,28 @@ def test_rescoring_demotes_plans_that_hit_a_confident_agent():
     assert (unsure[0, :, 0] > unsure[0, :, 1]).all()
 
 
+def test_decode_without_rescoring_takes_the_planners_best_mode():
+    """decode(rescore=False) chooses by the plan classifier alone; with the rescoring the choice follows
+    rescore_plans. Every agent counts as confident here (threshold below 0), so the two can differ."""
+    cfg = dataclasses.replace(tiny_config(True), score_threshold=-1.0)
+    torch.manual_seed(0)
+    model = SparcAdModel(cfg).eval()
+    inputs = synthetic_inputs(cfg, batch=2)
+    with torch.no_grad():
+        outputs = model(inputs)
+    motion, command = outputs.motion, inputs.command
+    boxes = outputs.det.anchors[-1].gather(1, motion.agent_index[..., None].expand(-1, -1, 11))
+    scores = outputs.det.logits[-1].sigmoid().max(dim=-1).values.gather(1, motion.agent_index)
+    rescored = rescore_plans(motion, boxes, scores, cfg.score_threshold)
+    assert (rescored < motion.plan_cls.sigmoid()).any()  # some mode meets some agent
+    for rescore, plan_scores in ((True, rescored), (False, motion.plan_cls.sigmoid())):
+        for b, prediction in enumerate(model.decode(outputs, command, rescore)):
+            c = int(command[b])
+            best = int(plan_scores[b, c].argmax())
+            np.testing.assert_array_equal(prediction.waypoints, motion.plan_reg[b, c, best].double().numpy())
+            np.testing.assert_array_equal(prediction.plan_scores, plan_scores[b].numpy())
+
+
 def reference_corners(self, image, grid):
     """FeatureMaps.corners written one corner at a time."""
     h, w = self.heights.to(grid.dtype), self.widths.to(grid.dtype)
