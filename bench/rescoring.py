@@ -11,11 +11,17 @@ rescoring (a run directory of `bench/results.py` or `bench/replicates.py`). Work
 
     python bench/rescoring.py --data DATA [--checkpoint FILE] [--sequences 12]
         [--suite dev10 --with-rescoring RUN_DIR --out OUT --workers 2]
+
+`--calibrate PRECISION --out FILE` instead writes a copy of the checkpoint whose `score_threshold` is the
+lowest at which the motion agents kept are still PRECISION true on the held-out frames (centres within
+2 m of a labelled agent, matched greedily by score). SparseDrive's 0.3 was set for models trained for
+days; at this project's budget the detection scores crowd between 0.2 and 0.3.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import logging
 import sys
 from pathlib import Path
@@ -26,7 +32,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from agent.sparcad.agent import SparcAdAgent  # noqa: E402
-from agent.sparcad.checkpoint import CheckpointError, load_checkpoint  # noqa: E402
+from agent.sparcad.checkpoint import CheckpointError, load_checkpoint, save_checkpoint  # noqa: E402
 from agent.sparcad.dataset import (  # noqa: E402
     LogCache,
     SequenceRenderer,
@@ -34,10 +40,12 @@ from agent.sparcad.dataset import (  # noqa: E402
     episode_files,
     split_episodes,
 )
+from agent.sparcad.det_head import X, Y  # noqa: E402
 from agent.sparcad.model import SparcAdModel  # noqa: E402
 from agent.sparcad.train import TrainConfig  # noqa: E402
 from agent.sparcad.validation import VALIDATION_SEED, plan_metrics  # noqa: E402
 from bench.results import CHECKPOINTS, AgentRun, drive_against, file_hash  # noqa: E402
+from eval.openloop import greedy_match  # noqa: E402
 
 logger = logging.getLogger("bench.rescoring")
 
@@ -84,6 +92,67 @@ def rescoring_activity(model: SparcAdModel, renderer: SequenceRenderer, cfg: Tra
     return result
 
 
+def agent_scores(
+    model: SparcAdModel, renderer: SequenceRenderer, cfg: TrainConfig
+) -> tuple[list[np.ndarray], list[np.ndarray]]:
+    """Per held-out frame, the scores of the motion agents (the detections the rescoring reads) and their
+    centre distances to the labelled agents: (scores (K,) per frame, distances (K, N) per frame)."""
+    sampler = SequenceSampler(renderer.logs.standing, cfg.validation_length)
+    scores, distances = [], []
+    with torch.no_grad():
+        for k in range(cfg.validation_sequences):
+            samples = renderer.render(sampler.ref(cfg.seed + VALIDATION_SEED, k), cfg.validation_length, 1)
+            model.reset_memory()
+            for sample in samples:
+                outputs = model(sample.inputs, with_depth=False)
+                index = outputs.motion.agent_index[0]
+                scores.append(outputs.det.logits[-1][0].sigmoid().max(dim=-1).values[index].double().numpy())
+                centres = outputs.det.anchors[-1][0][index][:, X : Y + 1].double().numpy()
+                truth = sample.labels.boxes[:, X : Y + 1]
+                distances.append(np.linalg.norm(centres[:, None] - truth[None], axis=-1))
+    return scores, distances
+
+
+def precision_threshold(
+    scores: list[np.ndarray], distances: list[np.ndarray], precision: float, match_distance: float = 2.0
+) -> tuple[float, int, int]:
+    """The lowest score threshold at which the agents kept (score above it) are still at least `precision`
+    true, matched greedily by centre distance below `match_distance` (nuScenes' matching, classes pooled):
+    (threshold, agents kept, of them true). 1.0 keeps none when no prefix is precise enough."""
+    is_tp, frame, index, _ = greedy_match(distances, scores, match_distance)
+    ordered = np.array([scores[f][i] for f, i in zip(frame, index, strict=True)])
+    true = np.cumsum(is_tp)
+    precise = np.nonzero(true / np.arange(1, len(true) + 1) >= precision)[0]
+    if not len(precise):
+        return 1.0, 0, 0
+    last = int(precise.max())
+    # Strictly below the last kept score, above the next one: rescore_plans keeps scores > threshold.
+    below = ordered[last + 1] if last + 1 < len(ordered) else 0.0
+    return float((ordered[last] + below) / 2), last + 1, int(true[last])
+
+
+def calibrate(checkpoint: Path, data: Path, sequences: int, precision: float, out: Path) -> None:
+    """Write a copy of `checkpoint` whose config's score_threshold is `precision_threshold` on the
+    held-out frames; weights, anchors and training provenance unchanged, the command extended."""
+    cfg = TrainConfig(data=str(data), validation_sequences=sequences)
+    _, held_out = split_episodes(episode_files(data), cfg.validation_fraction)
+    try:
+        model, info = load_checkpoint(checkpoint)
+    except CheckpointError as exc:
+        raise SystemExit(f"--checkpoint: {exc}") from None
+    model.eval()
+    scores, distances = agent_scores(model, SequenceRenderer(model.cfg, LogCache(held_out)), cfg)
+    threshold, kept, true = precision_threshold(scores, distances, precision)
+    logger.info(
+        "precision %.2f: score threshold %.3f (was %.3f); %d agents kept over %d frames, %d of them true",
+        precision, threshold, model.cfg.score_threshold, kept, len(scores), true,
+    )  # fmt: skip
+    model.cfg = dataclasses.replace(model.cfg, score_threshold=threshold)
+    command = f"{info.provenance.command}; python bench/rescoring.py --calibrate {precision:g} {checkpoint}"
+    save_checkpoint(model, out, dataclasses.replace(info.provenance, command=command, created=""), half=True)
+    logger.info("wrote %s (%s)", out, file_hash(out))
+
+
 def open_loop(checkpoint: Path, data: Path, sequences: int) -> dict[str, float]:
     cfg = TrainConfig(data=str(data), validation_sequences=sequences)
     _, held_out = split_episodes(episode_files(data), cfg.validation_fraction)
@@ -104,7 +173,15 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--out", type=Path, help="where the closed-loop run without the rescoring goes")
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument(
+        "--calibrate",
+        type=float,
+        metavar="PRECISION",
+        help="instead: write to --out a copy of the checkpoint with the score threshold of this precision",
+    )
     args = parser.parse_args(argv)
+    if args.calibrate is not None and (args.out is None or not 0 < args.calibrate < 1):
+        parser.error("--calibrate needs a precision between 0 and 1 and --out FILE")
     if args.suite and (args.with_rescoring is None or args.out is None):
         parser.error("--suite needs --with-rescoring RUN_DIR and --out DIR")
     if args.sequences < 1:
@@ -114,6 +191,9 @@ def main(argv: list[str] | None = None) -> None:
     torch.set_num_threads(args.threads)
     digest = file_hash(args.checkpoint) if args.checkpoint.is_file() else "missing"
     logger.info("checkpoint %s (%s), %d held-out sequences", args.checkpoint, digest, args.sequences)
+    if args.calibrate is not None:
+        calibrate(args.checkpoint, args.data, args.sequences, args.calibrate, args.out)
+        return
     r = open_loop(args.checkpoint, args.data, args.sequences)
     logger.info(
         "open loop, %d frames: the rescoring penalises some mode of the command in %.1f %% and changes the "
