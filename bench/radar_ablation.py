@@ -147,7 +147,7 @@ def main(argv: list[str] | None = None) -> None:
     if args.suite:
         run = AgentRun("C+R, radar taken away", "bench.radar_ablation:RadarBlindAgent", args.checkpoint)
         blind, seeing, diff = drive_against(
-            run, args.suite, args.out, args.with_radar, args.workers, args.threads
+            run, args.suite, args.out, args.with_radar, args.workers, args.threads, "--with-radar"
         )
         logger.info(
             "%s closed loop: DS %.2f (SR %.1f %%) without radar, %.2f (SR %.1f %%) with it; without - with, "

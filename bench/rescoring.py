@@ -118,22 +118,29 @@ def precision_threshold(
 ) -> tuple[float, int, int]:
     """The lowest score threshold at which the agents kept (score above it) are still at least `precision`
     true, matched greedily by centre distance below `match_distance` (nuScenes' matching, classes pooled):
-    (threshold, agents kept, of them true). 1.0 keeps none when no prefix is precise enough."""
+    (threshold, agents kept, of them true). The threshold lies halfway between the last score kept and the
+    first dropped (taken as 0 when all are kept); it never cuts between equal scores, as `rescore_plans` keeps
+    scores strictly above it. 1.0 keeps none when no cut is precise enough."""
     is_tp, frame, index, _ = greedy_match(distances, scores, match_distance)
-    ordered = np.array([scores[f][i] for f, i in zip(frame, index, strict=True)])
+    ordered = np.array([scores[f][i] for f, i in zip(frame, index, strict=True)], dtype=np.float32)
     true = np.cumsum(is_tp)
-    precise = np.nonzero(true / np.arange(1, len(true) + 1) >= precision)[0]
+    at_cut = np.append(ordered[:-1] > ordered[1:], True)
+    precise = np.nonzero(at_cut & (true / np.arange(1, len(true) + 1) >= precision))[0]
     if not len(precise):
         return 1.0, 0, 0
     last = int(precise.max())
-    # Strictly below the last kept score, above the next one: rescore_plans keeps scores > threshold.
-    below = ordered[last + 1] if last + 1 < len(ordered) else 0.0
-    return float((ordered[last] + below) / 2), last + 1, int(true[last])
+    kept, dropped = ordered[last], ordered[last + 1] if last + 1 < len(ordered) else np.float32(0.0)
+    # In the scores' own float32, so the comparison in rescore_plans falls the same side of it.
+    threshold = np.float32((kept + dropped) / 2)
+    if not dropped <= threshold < kept:
+        threshold = dropped
+    return float(threshold), last + 1, int(true[last])
 
 
 def calibrate(checkpoint: Path, data: Path, sequences: int, precision: float, out: Path) -> None:
     """Write a copy of `checkpoint` whose config's score_threshold is `precision_threshold` on the
-    held-out frames; weights, anchors and training provenance unchanged, the command extended."""
+    held-out frames; weights, anchors and training provenance kept, the command extended by this one and
+    the creation time renewed."""
     cfg = TrainConfig(data=str(data), validation_sequences=sequences)
     _, held_out = split_episodes(episode_files(data), cfg.validation_fraction)
     try:
@@ -148,7 +155,10 @@ def calibrate(checkpoint: Path, data: Path, sequences: int, precision: float, ou
         precision, threshold, model.cfg.score_threshold, kept, len(scores), true,
     )  # fmt: skip
     model.cfg = dataclasses.replace(model.cfg, score_threshold=threshold)
-    command = f"{info.provenance.command}; python bench/rescoring.py --calibrate {precision:g} {checkpoint}"
+    command = (
+        f"{info.provenance.command}; python bench/rescoring.py --data {data} --checkpoint {checkpoint} "
+        f"--sequences {sequences} --calibrate {precision:g} --out {out}"
+    )
     save_checkpoint(model, out, dataclasses.replace(info.provenance, command=command, created=""), half=True)
     logger.info("wrote %s (%s)", out, file_hash(out))
 
@@ -182,6 +192,8 @@ def main(argv: list[str] | None = None) -> None:
     args = parser.parse_args(argv)
     if args.calibrate is not None and (args.out is None or not 0 < args.calibrate < 1):
         parser.error("--calibrate needs a precision between 0 and 1 and --out FILE")
+    if args.calibrate is not None and args.suite:
+        parser.error("--calibrate writes a checkpoint and drives nothing: drop --suite")
     if args.suite and (args.with_rescoring is None or args.out is None):
         parser.error("--suite needs --with-rescoring RUN_DIR and --out DIR")
     if args.sequences < 1:
@@ -205,7 +217,7 @@ def main(argv: list[str] | None = None) -> None:
     if args.suite:
         run = AgentRun("without rescoring", "bench.rescoring:NoRescoringAgent", args.checkpoint)
         without, shipped, diff = drive_against(
-            run, args.suite, args.out, args.with_rescoring, args.workers, args.threads
+            run, args.suite, args.out, args.with_rescoring, args.workers, args.threads, "--with-rescoring"
         )
         logger.info(
             "%s closed loop: DS %.2f (SR %.1f %%) without the rescoring, %.2f (SR %.1f %%) with it; "

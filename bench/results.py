@@ -133,10 +133,11 @@ def closed_loop_row(run_dir: Path, spec: SuiteSpec, weathers: dict[str, str]) ->
 
 
 def drive_against(
-    run: AgentRun, suite: str, out: Path, baseline: Path, workers: int, threads: int
+    run: AgentRun, suite: str, out: Path, baseline: Path, workers: int, threads: int, baseline_flag: str
 ) -> tuple[dict[str, object], dict[str, object], PairedDifference]:
     """Drive `run` on `suite` into `out` (which resumes) and pair its driving score by route against the
-    run directory `baseline` of the same suite: (run's row, baseline's row, run - baseline)."""
+    run directory `baseline` of the same suite (named by the command-line flag `baseline_flag` in
+    errors): (run's row, baseline's row, run - baseline)."""
     drive(run, suite, out, workers, threads, None)
     spec = resolve_suite(suite)
     weathers = route_weathers(spec)
@@ -144,7 +145,7 @@ def drive_against(
     try:
         diff = paired_difference(row["DS_by_route"], baseline_row["DS_by_route"])
     except TooFewRoutes as exc:
-        raise SystemExit(f"{baseline}: {exc}") from exc
+        raise SystemExit(f"{baseline_flag} {baseline}: {exc}") from exc
     return row, baseline_row, diff
 
 

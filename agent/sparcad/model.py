@@ -42,9 +42,10 @@ class ModelOutput:
 class Prediction:
     """One sample's decoded outputs (numpy, ego frame).
 
-    waypoints (6, 2): the chosen plan; plan_scores (3, modes) after collision rescoring; detections: the
-    motion agents above the score threshold: xyz, lwh, yaw, velocity, score, kind, mode_scores (D, modes);
-    forecasts (D, modes, T_f, 2) positions; map_polylines: points (L, P, 2), kind (L,), score (L,).
+    waypoints (6, 2): the chosen plan; plan_scores (3, modes) after collision rescoring (unless decode's
+    rescore is False); detections: the motion agents above the score threshold: xyz, lwh, yaw, velocity,
+    score, kind, mode_scores (D, modes); forecasts (D, modes, T_f, 2) positions; map_polylines: points
+    (L, P, 2), kind (L,), score (L,).
     """
 
     waypoints: np.ndarray

@@ -326,24 +326,31 @@ def test_rescoring_demotes_plans_that_hit_a_confident_agent():
 
 def test_decode_without_rescoring_takes_the_planners_best_mode():
     """decode(rescore=False) chooses by the plan classifier alone; with the rescoring the choice follows
-    rescore_plans. Every agent counts as confident here (threshold below 0), so the two can differ."""
+    rescore_plans. The classifier's favourite mode is made to drive into the first motion agent, which
+    stands still and counts as confident (threshold below 0); the other modes run far from every agent."""
     cfg = dataclasses.replace(tiny_config(True), score_threshold=-1.0)
     torch.manual_seed(0)
     model = SparcAdModel(cfg).eval()
-    inputs = synthetic_inputs(cfg, batch=2)
+    inputs = synthetic_inputs(cfg, batch=1)
     with torch.no_grad():
         outputs = model(inputs)
-    motion, command = outputs.motion, inputs.command
-    boxes = outputs.det.anchors[-1].gather(1, motion.agent_index[..., None].expand(-1, -1, 11))
-    scores = outputs.det.logits[-1].sigmoid().max(dim=-1).values.gather(1, motion.agent_index)
-    rescored = rescore_plans(motion, boxes, scores, cfg.score_threshold)
-    assert (rescored < motion.plan_cls.sigmoid()).any()  # some mode meets some agent
-    for rescore, plan_scores in ((True, rescored), (False, motion.plan_cls.sigmoid())):
-        for b, prediction in enumerate(model.decode(outputs, command, rescore)):
-            c = int(command[b])
-            best = int(plan_scores[b, c].argmax())
-            np.testing.assert_array_equal(prediction.waypoints, motion.plan_reg[b, c, best].double().numpy())
-            np.testing.assert_array_equal(prediction.plan_scores, plan_scores[b].numpy())
+    motion, command = outputs.motion, int(inputs.command[0])
+    agents = outputs.det.anchors[-1].gather(1, motion.agent_index[..., None].expand(-1, -1, 11))
+    plan_reg = torch.full_like(motion.plan_reg, 1000.0)
+    plan_reg[:, :, :, :, 1] += torch.arange(cfg.plan_modes, dtype=plan_reg.dtype)[:, None] * 100.0
+    plan_reg[0, command, 0] = agents[0, 0, :2]  # every step on the agent's centre
+    plan_cls = torch.zeros_like(motion.plan_cls)
+    plan_cls[0, command] = torch.linspace(3.0, -3.0, cfg.plan_modes)  # mode 0 first, then 1, 2, ...
+    motion = dataclasses.replace(
+        motion, plan_reg=plan_reg, plan_cls=plan_cls, motion_reg=torch.zeros_like(motion.motion_reg)
+    )
+    outputs = dataclasses.replace(outputs, motion=motion)
+    without = model.decode(outputs, inputs.command, rescore=False)[0]
+    with_rescoring = model.decode(outputs, inputs.command)[0]
+    np.testing.assert_array_equal(without.waypoints, plan_reg[0, command, 0].double().numpy())
+    np.testing.assert_array_equal(without.plan_scores, plan_cls[0].sigmoid().numpy())
+    np.testing.assert_array_equal(with_rescoring.waypoints, plan_reg[0, command, 1].double().numpy())
+    assert with_rescoring.plan_scores[command, 0] < 0 < with_rescoring.plan_scores[command, 1]
 
 
 def reference_corners(self, image, grid):

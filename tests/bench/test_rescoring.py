@@ -23,15 +23,27 @@ def test_threshold_keeps_the_longest_prefix_that_is_precise_enough():
     ]
     threshold, kept, true = precision_threshold(scores, distances, 0.5)
     assert (kept, true) == (4, 2)
-    assert threshold == pytest.approx(0.55)  # between the last kept (0.6) and the first dropped (0.5)
+    assert threshold == pytest.approx(0.55, abs=1e-6)  # between the last kept, 0.6, and the first dropped
     threshold, kept, true = precision_threshold(scores, distances, 0.9)
     assert (kept, true) == (1, 1)
-    assert threshold == pytest.approx(0.85)
+    assert threshold == pytest.approx(0.85, abs=1e-6)
 
 
 def test_a_matched_truth_is_not_matched_twice_and_nothing_precise_keeps_none():
     # Both agents lie on the same labelled agent: the higher-scored one takes it, the other is false.
     scores = [np.array([0.4, 0.3])]
     distances = [np.array([[0.1], [0.2]])]
-    assert precision_threshold(scores, distances, 0.75) == (pytest.approx(0.35), 1, 1)
+    assert precision_threshold(scores, distances, 0.75) == (pytest.approx(0.35, abs=1e-6), 1, 1)
     assert precision_threshold([np.array([0.4])], [np.array([[5.0]])], 0.5) == (1.0, 0, 0)
+
+
+def test_no_cut_between_equal_scores_and_all_kept_gives_zero():
+    # In score order: 0.5 true, 0.4 true, 0.4 false, 0.3 false. At precision 0.9 the first two would do,
+    # but a threshold cannot keep one 0.4 and drop the other: only the 0.5 is kept.
+    scores = [np.array([0.5, 0.4]), np.array([0.4, 0.3])]
+    distances = [np.array([[0.1, 9.0], [9.0, 0.1]]), np.array([[9.0], [9.0]])]
+    threshold, kept, true = precision_threshold(scores, distances, 0.9)
+    assert (kept, true) == (1, 1)
+    assert 0.4 < threshold < 0.5
+    threshold, kept, true = precision_threshold([np.array([0.7, 0.2])], [np.array([[0.0], [0.5]])], 0.5)
+    assert (threshold, kept, true) == (pytest.approx(0.1, abs=1e-6), 2, 1)
