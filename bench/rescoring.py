@@ -24,6 +24,7 @@ import argparse
 import dataclasses
 import logging
 import sys
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -32,16 +33,17 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from agent.sparcad.agent import SparcAdAgent  # noqa: E402
-from agent.sparcad.checkpoint import CheckpointError, load_checkpoint, save_checkpoint  # noqa: E402
+from agent.sparcad.checkpoint import CheckpointError, CheckpointInfo, load_checkpoint, save_checkpoint  # noqa: E402
 from agent.sparcad.dataset import (  # noqa: E402
     LogCache,
+    Sample,
     SequenceRenderer,
     SequenceSampler,
     episode_files,
     split_episodes,
 )
 from agent.sparcad.det_head import X, Y  # noqa: E402
-from agent.sparcad.model import SparcAdModel  # noqa: E402
+from agent.sparcad.model import ModelOutput, SparcAdModel  # noqa: E402
 from agent.sparcad.train import TrainConfig  # noqa: E402
 from agent.sparcad.validation import VALIDATION_SEED, plan_metrics  # noqa: E402
 from bench.results import CHECKPOINTS, AgentRun, drive_against, file_hash  # noqa: E402
@@ -60,29 +62,38 @@ class NoRescoringAgent(SparcAdAgent):
         super().__init__(checkpoint, radar=None, device="auto")
 
 
+def held_out_frames(
+    model: SparcAdModel, renderer: SequenceRenderer, cfg: TrainConfig
+) -> Iterator[tuple[Sample, ModelOutput]]:
+    """Each held-out frame (the sequences validation reads, temporal memory carried through each) with the
+    model's outputs on it; no depth is rendered or predicted."""
+    sampler = SequenceSampler(renderer.logs.standing, cfg.validation_length)
+    with torch.no_grad():
+        for k in range(cfg.validation_sequences):
+            ref = sampler.ref(cfg.seed + VALIDATION_SEED, k)
+            samples = renderer.render(ref, cfg.validation_length, 1, with_depth=False)
+            model.reset_memory()
+            for sample in samples:
+                yield sample, model(sample.inputs, with_depth=False)
+
+
 def rescoring_activity(model: SparcAdModel, renderer: SequenceRenderer, cfg: TrainConfig) -> dict[str, float]:
     """Over the held-out sequences: the share of frames in which the rescoring penalises some mode of the
     command (`penalised`) and in which it changes the chosen mode (`changed`), and the planning L2 and
     collision rate at 3 s with the rescoring and without it."""
-    sampler = SequenceSampler(renderer.logs.standing, cfg.validation_length)
     penalised, changed, truths, futures = [], [], [], []
     plans: dict[bool, list[np.ndarray]] = {True: [], False: []}
-    with torch.no_grad():
-        for k in range(cfg.validation_sequences):
-            samples = renderer.render(sampler.ref(cfg.seed + VALIDATION_SEED, k), cfg.validation_length, 1)
-            model.reset_memory()
-            for sample in samples:
-                outputs = model(sample.inputs, with_depth=False)
-                command = int(sample.inputs.command[0])
-                chosen = {}
-                for rescore in (True, False):
-                    prediction = model.decode(outputs, sample.inputs.command, rescore)[0]
-                    plans[rescore].append(prediction.waypoints)
-                    chosen[rescore] = prediction.plan_scores[command]
-                penalised.append(bool((chosen[True] < chosen[False]).any()))
-                changed.append(chosen[True].argmax() != chosen[False].argmax())
-                truths.append(sample.labels.ego_future)
-                futures.append(sample.future)
+    for sample, outputs in held_out_frames(model, renderer, cfg):
+        command = int(sample.inputs.command[0])
+        chosen = {}
+        for rescore in (True, False):
+            prediction = model.decode(outputs, sample.inputs.command, rescore)[0]
+            plans[rescore].append(prediction.waypoints)
+            chosen[rescore] = prediction.plan_scores[command]
+        penalised.append(bool((chosen[True] < chosen[False]).any()))
+        changed.append(chosen[True].argmax() != chosen[False].argmax())
+        truths.append(sample.labels.ego_future)
+        futures.append(sample.future)
     result = {"frames": float(len(changed)), "penalised": float(np.mean(penalised))}
     result["changed"] = float(np.mean(changed))
     for rescore, name in ((True, "with"), (False, "without")):
@@ -97,20 +108,28 @@ def agent_scores(
 ) -> tuple[list[np.ndarray], list[np.ndarray]]:
     """Per held-out frame, the scores of the motion agents (the detections the rescoring reads) and their
     centre distances to the labelled agents: (scores (K,) per frame, distances (K, N) per frame)."""
-    sampler = SequenceSampler(renderer.logs.standing, cfg.validation_length)
     scores, distances = [], []
-    with torch.no_grad():
-        for k in range(cfg.validation_sequences):
-            samples = renderer.render(sampler.ref(cfg.seed + VALIDATION_SEED, k), cfg.validation_length, 1)
-            model.reset_memory()
-            for sample in samples:
-                outputs = model(sample.inputs, with_depth=False)
-                index = outputs.motion.agent_index[0]
-                scores.append(outputs.det.logits[-1][0].sigmoid().max(dim=-1).values[index].double().numpy())
-                centres = outputs.det.anchors[-1][0][index][:, X : Y + 1].double().numpy()
-                truth = sample.labels.boxes[:, X : Y + 1]
-                distances.append(np.linalg.norm(centres[:, None] - truth[None], axis=-1))
+    for sample, outputs in held_out_frames(model, renderer, cfg):
+        index = outputs.motion.agent_index[0]
+        scores.append(outputs.det.logits[-1][0].sigmoid().max(dim=-1).values[index].double().numpy())
+        centres = outputs.det.anchors[-1][0][index][:, X : Y + 1].double().numpy()
+        truth = sample.labels.boxes[:, X : Y + 1]
+        distances.append(np.linalg.norm(centres[:, None] - truth[None], axis=-1))
     return scores, distances
+
+
+def load_held_out(
+    checkpoint: Path, data: Path, sequences: int
+) -> tuple[SparcAdModel, CheckpointInfo, SequenceRenderer, TrainConfig]:
+    """The checkpoint's model (eval mode) and a renderer of the dataset's held-out episodes, with the
+    validation settings that pick `sequences` sequences from them."""
+    cfg = TrainConfig(data=str(data), validation_sequences=sequences)
+    _, held_out = split_episodes(episode_files(data), cfg.validation_fraction)
+    try:
+        model, info = load_checkpoint(checkpoint)
+    except CheckpointError as exc:
+        raise SystemExit(f"--checkpoint: {exc}") from None
+    return model, info, SequenceRenderer(model.cfg, LogCache(held_out)), cfg
 
 
 def precision_threshold(
@@ -141,14 +160,8 @@ def calibrate(checkpoint: Path, data: Path, sequences: int, precision: float, ou
     """Write a copy of `checkpoint` whose config's score_threshold is `precision_threshold` on the
     held-out frames; weights, anchors and training provenance kept, the command extended by this one and
     the creation time renewed."""
-    cfg = TrainConfig(data=str(data), validation_sequences=sequences)
-    _, held_out = split_episodes(episode_files(data), cfg.validation_fraction)
-    try:
-        model, info = load_checkpoint(checkpoint)
-    except CheckpointError as exc:
-        raise SystemExit(f"--checkpoint: {exc}") from None
-    model.eval()
-    scores, distances = agent_scores(model, SequenceRenderer(model.cfg, LogCache(held_out)), cfg)
+    model, info, renderer, cfg = load_held_out(checkpoint, data, sequences)
+    scores, distances = agent_scores(model, renderer, cfg)
     threshold, kept, true = precision_threshold(scores, distances, precision)
     logger.info(
         "precision %.2f: score threshold %.3f (was %.3f); %d agents kept over %d frames, %d of them true",
@@ -164,13 +177,8 @@ def calibrate(checkpoint: Path, data: Path, sequences: int, precision: float, ou
 
 
 def open_loop(checkpoint: Path, data: Path, sequences: int) -> dict[str, float]:
-    cfg = TrainConfig(data=str(data), validation_sequences=sequences)
-    _, held_out = split_episodes(episode_files(data), cfg.validation_fraction)
-    try:
-        model = load_checkpoint(checkpoint)[0].eval()
-    except CheckpointError as exc:
-        raise SystemExit(f"--checkpoint: {exc}") from None
-    return rescoring_activity(model, SequenceRenderer(model.cfg, LogCache(held_out)), cfg)
+    model, _, renderer, cfg = load_held_out(checkpoint, data, sequences)
+    return rescoring_activity(model, renderer, cfg)
 
 
 def main(argv: list[str] | None = None) -> None:
