@@ -7,6 +7,8 @@ built and `Inputs.radar` is never read: the camera-only SparseDrive-style baseli
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 
 import numpy as np
@@ -53,6 +55,24 @@ class Prediction:
     detections: dict[str, np.ndarray]
     forecasts: np.ndarray
     map_polylines: dict[str, np.ndarray]
+
+
+@contextmanager
+def one_thread() -> Iterator[None]:
+    """Run torch's CPU operations on one thread inside the block, then restore the thread count.
+
+    The decoders and the motion head run so, which makes the model's outputs the same at any thread
+    count: MKL's matrix products round differently on two threads than on one for 5 to 11 rows (torch
+    2.13, MKL 2024.2; the motion head's top-10 map instances), and further shapes differ at four. The
+    encoders' outputs did not depend on the thread count (1 to 16 threads tried). The heads are
+    thousands of small operations, for which a second thread gained nothing (docs/model.md).
+    """
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(threads)
 
 
 class SparcAdModel(nn.Module):
@@ -131,9 +151,12 @@ class SparcAdModel(nn.Module):
             dt=inputs.dt,
             ego_status=inputs.ego_status,
         )
-        det = self.det_head(scene)
-        map_out = self.map_head(scene)
-        motion = self.motion_head(det, map_out, scene, self.det_head.encoder) if with_motion else None
+        motion = None
+        with one_thread():
+            det = self.det_head(scene)
+            map_out = self.map_head(scene)
+            if with_motion:
+                motion = self.motion_head(det, map_out, scene, self.det_head.encoder)
         return ModelOutput(det=det, map=map_out, motion=motion, depth=depth)
 
     @torch.no_grad()

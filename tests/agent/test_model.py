@@ -461,6 +461,34 @@ def test_inference_fast_paths_equal_the_autograd_path(radar, separable):
         assert torch.equal(getattr(fast.motion, name), getattr(slow.motion, name))
 
 
+@pytest.mark.parametrize("radar", [True, False])
+def test_outputs_do_not_depend_on_the_thread_count(radar):
+    """A results file must not change with the cores of the machine: the `small` model's outputs on 2 and
+    4 threads equal those on one, bit for bit (its motion head keeps the top 10 map instances, a row count
+    at which MKL's product rounds differently on two threads)."""
+    cfg = small(radar)
+    torch.manual_seed(0)
+    model = SparcAdModel(cfg).eval()
+    inputs = synthetic_inputs(cfg, batch=1)
+    outputs = {}
+    try:
+        for threads in (1, 2, 4):
+            torch.set_num_threads(threads)
+            with torch.inference_mode():
+                outputs[threads] = model(inputs)
+            model.reset_memory()
+            assert torch.get_num_threads() == threads
+    finally:
+        torch.set_num_threads(1)
+    want = outputs[1]
+    for threads in (2, 4):
+        got = outputs[threads]
+        for a, b in zip(got.det.logits + got.map.anchors, want.det.logits + want.map.anchors, strict=True):
+            assert torch.equal(a, b), threads
+        for name in ("motion_cls", "motion_reg", "plan_cls", "plan_reg"):
+            assert torch.equal(getattr(got.motion, name), getattr(want.motion, name)), (threads, name)
+
+
 def test_images_are_normalised_as_floats():
     cfg = tiny_config(False)
     obs = synthetic_observation(cfg)
