@@ -77,7 +77,9 @@ def plan_shift(
     distances, changed = [], []
     with torch.no_grad():
         for k in range(cfg.validation_sequences):
-            samples = renderer.render(sampler.ref(cfg.seed + VALIDATION_SEED, k), cfg.validation_length, 1)
+            samples = renderer.render(
+                sampler.ref(cfg.seed + VALIDATION_SEED, k), cfg.validation_length, 1, with_depth=False
+            )
             model.reset_memory()
             blind.reset_memory()
             for sample in samples:
