@@ -8,6 +8,10 @@ deviation and C+R - C with a Student-t interval over the replicates' differences
 issue's "at least 10 DS above camera-only" can be judged on: one training per model cannot tell a
 radar effect from the difference between two trainings of the same recipe (docs/training.md).
 
+The same is given by weather (clear, rain, fog, night and adverse, the three together): each
+replicate's C+R - C over the routes of that weather, and its mean with a t-interval over the
+replicates, for the issue's "radar gain larger in fog and at night than in clear weather".
+
 Each checkpoint is driven into OUT/<suite>/<agent>_<hash>, the directories `bench/results.py` uses, so
 the two scripts share runs and a rerun resumes. `--seed S` drives the suite's routes with other traffic
 and sensor noise (the runner's per-route seeds derive from it), into OUT/<suite>-seed<S>/. Writes
@@ -31,11 +35,20 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from bench.results import AGENTS, closed_loop_row, drive, file_hash, route_weathers, run_dir  # noqa: E402
+from bench.results import (  # noqa: E402
+    AGENTS,
+    WEATHER_GROUPS,
+    closed_loop_row,
+    drive,
+    file_hash,
+    route_weathers,
+    run_dir,
+)
 from eval.cli import resolve_suite  # noqa: E402
 from eval.paired import PairedDifference, TooFewRoutes, paired_difference  # noqa: E402
 
 RADAR, CAMERA = (next(a for a in AGENTS if a.agent == name) for name in ("sparcad", "camera-only"))
+WEATHER_SPLIT = (*WEATHER_GROUPS, "adverse")
 
 
 def _by_replicate(scores: list[float]) -> dict[str, float]:
@@ -51,6 +64,53 @@ def _paired(first: dict[str, float], second: dict[str, float], suite: str) -> Pa
 
 def _interval(d: dict) -> str:
     return f"{d['mean']:+.2f} [{d['low']:.2f}, {d['high']:.2f}]"
+
+
+def weather_scores(row: dict) -> dict[str, float | None]:
+    """A `closed_loop_row`'s driving score by weather group, adverse included (None: no such route)."""
+    return {**row["DS_by_weather"], "adverse": row["DS_adverse"]}
+
+
+def weather_differences(replicates: list[dict]) -> dict[str, dict | None]:
+    """Per weather group, C+R - C over the replicates (each replicate's difference of its two mean
+    scores on that group's routes) with a t-interval; None where fewer than two replicates have such
+    routes."""
+    result: dict[str, dict | None] = {}
+    for group in WEATHER_SPLIT:
+        radar, camera = {}, {}
+        for i, r in enumerate(replicates):
+            if r["radar_DS_by_weather"][group] is not None and r["camera_DS_by_weather"][group] is not None:
+                radar[str(i)], camera[str(i)] = (
+                    r["radar_DS_by_weather"][group],
+                    r["camera_DS_by_weather"][group],
+                )
+        try:
+            result[group] = vars(paired_difference(radar, camera))
+        except TooFewRoutes:
+            result[group] = None
+    return result
+
+
+def _weather_lines(replicates: list[dict], overall: dict) -> list[str]:
+    lines = [
+        "",
+        "C+R - C by weather (per replicate: over the routes of that weather; last column: 95 % t-interval "
+        "over the replicates)",
+        "",
+        "| weather | "
+        + " | ".join(str(i) for i in range(1, len(replicates) + 1))
+        + " | over the replicates |",
+        "|---|" + "---|" * (len(replicates) + 1),
+    ]
+    for group in WEATHER_SPLIT:
+        cells = [group]
+        for r in replicates:
+            radar, camera = r["radar_DS_by_weather"][group], r["camera_DS_by_weather"][group]
+            cells.append("-" if radar is None or camera is None else f"{radar - camera:+.2f}")
+        by_replicate = overall["by_weather"][group]
+        cells.append("-" if by_replicate is None else _interval(by_replicate))
+        lines.append("| " + " | ".join(cells) + " |")
+    return lines
 
 
 def markdown(suite: str, replicates: list[dict], overall: dict, command: str, date: str) -> str:
@@ -83,6 +143,7 @@ def markdown(suite: str, replicates: list[dict], overall: dict, command: str, da
         lines[-1] += (
             f"C+R - C {_interval(overall['paired_by_replicate'])} (95 % t-interval over the replicates)."
         )
+    lines += _weather_lines(replicates, overall)
     return "\n".join(lines) + "\n"
 
 
@@ -132,6 +193,8 @@ def main(argv: list[str] | None = None) -> None:
                 "camera_DS": camera["DS"],
                 "radar_SR": radar["SR"],
                 "camera_SR": camera["SR"],
+                "radar_DS_by_weather": weather_scores(radar),
+                "camera_DS_by_weather": weather_scores(camera),
                 "paired_by_route": vars(_paired(radar["DS_by_route"], camera["DS_by_route"], args.suite)),
             }
         )
@@ -145,6 +208,7 @@ def main(argv: list[str] | None = None) -> None:
         "paired_by_replicate": None
         if len(replicates) < 2
         else vars(_paired(_by_replicate(radar_ds), _by_replicate(camera_ds), args.suite)),
+        "by_weather": weather_differences(replicates),
     }
     command = "python bench/replicates.py " + " ".join(argv if argv is not None else sys.argv[1:])
     date = time.strftime("%Y-%m-%d")
