@@ -30,6 +30,7 @@ from agent.sparcad.ops import (
     FeatureMaps,
     InstanceAttention,
     RangeAdaptiveRadarAttention,
+    torch_threads,
 )
 
 NUM_LEVELS = 4
@@ -39,7 +40,8 @@ NUM_LEVELS = 4
 class Scene:
     """Everything the heads read: the FPN levels of every camera, ego->pixel projections (B, M, 4, 4), the
     image size (W, H), radar features (B, P, C), positions (B, P, 3) and mask (B, P) or None with radar off,
-    the temporal inputs: continues (B,), prev2cur (B, 4, 4), dt (B,); and ego_status (B, 4)."""
+    the temporal inputs: continues (B,), prev2cur (B, 4, 4), dt (B,); ego_status (B, 4); and the torch
+    threads the deformable aggregation runs on (the rest of the heads runs on one: ops.torch_threads)."""
 
     features: FeatureMaps
     projection: torch.Tensor
@@ -51,6 +53,7 @@ class Scene:
     prev2cur: torch.Tensor
     dt: torch.Tensor
     ego_status: torch.Tensor
+    threads: int
 
 
 @dataclass
@@ -75,7 +78,8 @@ class DeformableOp(nn.Module):
         self, feat: torch.Tensor, embed: torch.Tensor, anchor: torch.Tensor, scene: Scene
     ) -> torch.Tensor:
         points = self.keypoints(feat, anchor)
-        return self.aggregation(feat, embed, points, scene.features, scene.projection, scene.image_wh)
+        with torch_threads(scene.threads):
+            return self.aggregation(feat, embed, points, scene.features, scene.projection, scene.image_wh)
 
 
 class SparseHead(nn.Module, ABC):

@@ -7,8 +7,6 @@ built and `Inputs.radar` is never read: the camera-only SparseDrive-style baseli
 
 from __future__ import annotations
 
-from collections.abc import Iterator
-from contextlib import contextmanager
 from dataclasses import dataclass
 
 import numpy as np
@@ -24,6 +22,7 @@ from agent.sparcad.fusion import FrustumFusion
 from agent.sparcad.inputs import Inputs
 from agent.sparcad.map_head import MapHead
 from agent.sparcad.motion import MotionOutput, MotionPlanningHead, rescore_plans
+from agent.sparcad.ops import torch_threads
 from agent.sparcad.radar_encoder import RadarEncoder
 
 DET_ANCHORS = "det_head.bank.anchor"
@@ -55,24 +54,6 @@ class Prediction:
     detections: dict[str, np.ndarray]
     forecasts: np.ndarray
     map_polylines: dict[str, np.ndarray]
-
-
-@contextmanager
-def one_thread() -> Iterator[None]:
-    """Run torch's CPU operations on one thread inside the block, then restore the thread count.
-
-    The decoders and the motion head run so, which makes the model's outputs the same at any thread
-    count: MKL's matrix products round differently on two threads than on one for 5 to 11 rows (torch
-    2.13, MKL 2024.2; the motion head's top-10 map instances), and further shapes differ at four. The
-    encoders' outputs did not depend on the thread count (1 to 16 threads tried). The heads are
-    thousands of small operations, for which a second thread gained nothing (docs/model.md).
-    """
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
-        yield
-    finally:
-        torch.set_num_threads(threads)
 
 
 class SparcAdModel(nn.Module):
@@ -150,9 +131,13 @@ class SparcAdModel(nn.Module):
             prev2cur=inputs.prev2cur,
             dt=inputs.dt,
             ego_status=inputs.ego_status,
+            threads=torch.get_num_threads(),
         )
         motion = None
-        with one_thread():
+        # The heads are thousands of small operations, for which more threads gain nothing, and some of
+        # their matrix products round differently on several threads (see torch_threads); only their
+        # deformable aggregation runs on all of them.
+        with torch_threads(1):
             det = self.det_head(scene)
             map_out = self.map_head(scene)
             if with_motion:

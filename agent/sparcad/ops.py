@@ -10,17 +10,38 @@
   camera and FPN level, sampled bilinearly as `grid_sample(align_corners=False)` does (`FeatureMaps`),
   weighted by a softmax over camera x level x keypoint per channel group.
 - `InstanceAttention` (temporal and self attention), `FFN`.
+- `torch_threads`: the heads run on one thread, their deformable aggregation on all.
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Iterator
+from contextlib import contextmanager
 
 import torch
 from torch import nn
 from torch.nn import functional as F
 
 NEAR_PLANE = 0.1
+
+
+@contextmanager
+def torch_threads(threads: int) -> Iterator[None]:
+    """Run torch's CPU operations on `threads` threads inside the block, then restore the count.
+
+    The model runs its heads on one thread and their deformable aggregation on the caller's threads, and
+    so its outputs are the same at any thread count. MKL's matrix product (torch 2.13, MKL 2024.2) rounds
+    differently on two threads than on one for 5 to 11 rows (the motion head's top-10 map instances), and
+    further operations of the heads differ at four; the encoders' and the aggregation's operations gave
+    the same bits on 1 to 16 threads (docs/model.md, Devices).
+    """
+    previous = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(previous)
 
 
 class Attention(nn.Module):
