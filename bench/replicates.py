@@ -72,22 +72,25 @@ def weather_scores(row: dict) -> dict[str, float | None]:
 
 
 def weather_differences(replicates: list[dict]) -> dict[str, dict | None]:
-    """Per weather group, C+R - C over the replicates (each replicate's difference of its two mean
-    scores on that group's routes) with a t-interval; None where fewer than two replicates have such
-    routes."""
+    """Per weather group, C+R - C over the replicates that drove routes of that weather, with a
+    t-interval; None where fewer than two did. A replicate's difference is that of its two mean scores
+    on the group's routes (both models drive the same routes). In each result `routes`, `first_higher`
+    and `second_higher` count replicates."""
     result: dict[str, dict | None] = {}
     for group in WEATHER_SPLIT:
-        radar, camera = {}, {}
-        for i, r in enumerate(replicates):
-            if r["radar_DS_by_weather"][group] is not None and r["camera_DS_by_weather"][group] is not None:
-                radar[str(i)], camera[str(i)] = (
-                    r["radar_DS_by_weather"][group],
-                    r["camera_DS_by_weather"][group],
-                )
+        scored = {
+            str(i): (r["radar_DS_by_weather"][group], r["camera_DS_by_weather"][group])
+            for i, r in enumerate(replicates)
+            if r["radar_DS_by_weather"][group] is not None and r["camera_DS_by_weather"][group] is not None
+        }
         try:
-            result[group] = vars(paired_difference(radar, camera))
+            difference = paired_difference(
+                {i: s[0] for i, s in scored.items()}, {i: s[1] for i, s in scored.items()}
+            )
         except TooFewRoutes:
             result[group] = None
+        else:
+            result[group] = vars(difference)
     return result
 
 

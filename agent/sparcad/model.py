@@ -134,9 +134,12 @@ class SparcAdModel(nn.Module):
             threads=torch.get_num_threads(),
         )
         motion = None
-        # The heads are thousands of small operations, for which more threads gain nothing, and some of
-        # their matrix products round differently on several threads (see torch_threads); only their
-        # deformable aggregation runs on all of them.
+        # One thread for the heads makes the outputs the same at any thread count: MKL's matrix product
+        # (torch 2.13, MKL 2024.2) rounds differently on two threads than on one for 5 to 11 rows (the
+        # motion head's top-10 map instances), and more of the heads' operations differ at four. They are
+        # thousands of small operations, which a second thread hardly speeds up. Their deformable
+        # aggregation, whose operations gave the same bits on 1 to 16 threads, and the encoders run on the
+        # caller's threads (docs/model.md, Devices). Backward passes run on the caller's threads.
         with torch_threads(1):
             det = self.det_head(scene)
             map_out = self.map_head(scene)

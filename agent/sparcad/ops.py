@@ -10,7 +10,7 @@
   camera and FPN level, sampled bilinearly as `grid_sample(align_corners=False)` does (`FeatureMaps`),
   weighted by a softmax over camera x level x keypoint per channel group.
 - `InstanceAttention` (temporal and self attention), `FFN`.
-- `torch_threads`: the heads run on one thread, their deformable aggregation on all.
+- `torch_threads`: a block of operations on a given number of torch threads.
 """
 
 from __future__ import annotations
@@ -30,11 +30,8 @@ NEAR_PLANE = 0.1
 def torch_threads(threads: int) -> Iterator[None]:
     """Run torch's CPU operations on `threads` threads inside the block, then restore the count.
 
-    The model runs its heads on one thread and their deformable aggregation on the caller's threads, and
-    so its outputs are the same at any thread count. MKL's matrix product (torch 2.13, MKL 2024.2) rounds
-    differently on two threads than on one for 5 to 11 rows (the motion head's top-10 map instances), and
-    further operations of the heads differ at four; the encoders' and the aggregation's operations gave
-    the same bits on 1 to 16 threads (docs/model.md, Devices).
+    The count is process-wide (it resizes torch's thread pool), so this is not for blocks that run at the
+    same time in several Python threads.
     """
     previous = torch.get_num_threads()
     torch.set_num_threads(threads)

@@ -471,6 +471,7 @@ def test_outputs_do_not_depend_on_the_thread_count(radar):
     model = SparcAdModel(cfg).eval()
     inputs = synthetic_inputs(cfg, batch=1)
     outputs = {}
+    previous = torch.get_num_threads()
     try:
         for threads in (1, 2, 4):
             torch.set_num_threads(threads)
@@ -479,12 +480,14 @@ def test_outputs_do_not_depend_on_the_thread_count(radar):
             model.reset_memory()
             assert torch.get_num_threads() == threads
     finally:
-        torch.set_num_threads(1)
+        torch.set_num_threads(previous)
     want = outputs[1]
     for threads in (2, 4):
         got = outputs[threads]
-        for a, b in zip(got.det.logits + got.map.anchors, want.det.logits + want.map.anchors, strict=True):
-            assert torch.equal(a, b), threads
+        for head in ("det", "map"):
+            mine, theirs = getattr(got, head), getattr(want, head)
+            for a, b in zip(mine.anchors + mine.logits, theirs.anchors + theirs.logits, strict=True):
+                assert torch.equal(a, b), (threads, head)
         for name in ("motion_cls", "motion_reg", "plan_cls", "plan_reg"):
             assert torch.equal(getattr(got.motion, name), getattr(want.motion, name)), (threads, name)
 

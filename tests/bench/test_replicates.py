@@ -45,7 +45,7 @@ def test_weather_differences_over_the_replicates_that_have_the_weather():
     # fog: replicate 3 has no C+R fog score, so -10 and +30 -> mean 10, sd 28.28, t(0.975, 1) = 12.7062
     half = 12.7062 * math.sqrt(800) / math.sqrt(2)
     assert result["fog"]["mean"] == pytest.approx(10.0)
-    assert result["fog"]["high"] == pytest.approx(10 + half, rel=1e-5)
+    assert (result["fog"]["low"], result["fog"]["high"]) == pytest.approx((10 - half, 10 + half), rel=1e-5)
     # night in one replicate only, rain and adverse in none: no interval
     assert result["night"] is None and result["rain"] is None and result["adverse"] is None
 
