@@ -15,10 +15,11 @@ replicates, for the issue's "radar gain larger in fog and at night than in clear
 Each checkpoint is driven into OUT/<suite>/<agent>_<hash>, the directories `bench/results.py` uses, so
 the two scripts share runs and a rerun resumes. `--seed S` drives the suite's routes with other traffic
 and sensor noise (the runner's per-route seeds derive from it), into OUT/<suite>-seed<S>/. Writes
-OUT/replicates_<suite>[-seed<S>].md and .json.
+OUT/replicates_<suite>[-seed<S>].md and .json, or OUT/replicates_<NAME>.md and .json with `--name NAME`
+(so that another set of pairs on the same suite does not overwrite the summary).
 
     python bench/replicates.py --suite dev10 --out RESULTS --pair CR.safetensors C.safetensors
-        [--pair CR2.safetensors C2.safetensors ...] [--seed S] [--workers 2]
+        [--pair CR2.safetensors C2.safetensors ...] [--seed S] [--workers 2] [--name NAME]
 """
 
 from __future__ import annotations
@@ -26,6 +27,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import re
 import statistics
 import sys
 import time
@@ -166,7 +168,12 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--seed", type=int, default=None, help="suite seed (default: the suite's own)")
     parser.add_argument("--workers", type=int, default=1, help="routes at a time per drive")
     parser.add_argument("--threads", type=int, default=1, help="torch CPU threads per worker")
+    parser.add_argument(
+        "--name", default=None, help="summary files OUT/replicates_NAME.md/.json (default: the suite[-seedS])"
+    )
     args = parser.parse_args(argv)
+    if args.name is not None and not re.fullmatch(r"[\w.-]+", args.name):
+        parser.error(f"--name {args.name!r}: letters, digits, '_', '.' and '-' only")
     logging.basicConfig(level=logging.INFO, format="%(message)s")
     for path in (p for pair in args.pair for p in pair):
         if not path.is_file():
@@ -217,7 +224,7 @@ def main(argv: list[str] | None = None) -> None:
     date = time.strftime("%Y-%m-%d")
     text = markdown(label, replicates, overall, command, date)
     args.out.mkdir(parents=True, exist_ok=True)
-    stem = args.out / f"replicates_{label}"
+    stem = args.out / f"replicates_{args.name or label}"
     document = {
         "suite": args.suite,
         "seed": spec.seed,

@@ -1,4 +1,4 @@
-"""C+R - C by weather over replicates (bench/replicates.py), on hand-built replicate rows."""
+"""bench/replicates.py: C+R - C by weather over replicates, on hand-built replicate rows; `--name`."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
-from bench.replicates import markdown, weather_differences  # noqa: E402
+from bench.replicates import main, markdown, weather_differences  # noqa: E402
 
 
 def _replicate(radar: dict[str, float | None], camera: dict[str, float | None]) -> dict:
@@ -62,3 +62,11 @@ def test_markdown_lists_each_replicates_weather_difference():
     lines = markdown("dev10", REPLICATES, overall, "cmd", "2026-12-21").splitlines()
     assert "| fog | -10.00 | +30.00 | - | +10.00 [-244.12, 264.12] |" in lines
     assert "| night | +5.00 | - | - | - |" in lines
+
+
+def test_a_summary_name_with_a_path_in_it_is_refused(tmp_path, capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        main(["--suite", "dev10", "--out", str(tmp_path), "--pair", "a", "b", "--name", "../elsewhere"])
+    assert exit_info.value.code == 2
+    assert "--name '../elsewhere'" in capsys.readouterr().err
+    assert not any(tmp_path.iterdir())
