@@ -20,7 +20,7 @@ from agent.sparcad.losses import compute_losses
 from agent.sparcad.map_head import warp_polylines
 from agent.sparcad.model import SparcAdModel
 from agent.sparcad.motion import MotionOutput, rescore_plans
-from agent.sparcad.ops import FeatureMaps
+from agent.sparcad.ops import FeatureMaps, torch_threads
 from agent.sparcad.radar_encoder import RadarEncoder
 from sim.types import Command
 
@@ -490,6 +490,14 @@ def test_outputs_do_not_depend_on_the_thread_count(radar):
                 assert torch.equal(a, b), (threads, head)
         for name in ("motion_cls", "motion_reg", "plan_cls", "plan_reg"):
             assert torch.equal(getattr(got.motion, name), getattr(want.motion, name)), (threads, name)
+
+
+def test_torch_threads_restores_the_count_after_an_error():
+    previous = torch.get_num_threads()
+    with pytest.raises(RuntimeError), torch_threads(2):
+        assert torch.get_num_threads() == 2
+        raise RuntimeError
+    assert torch.get_num_threads() == previous
 
 
 def test_images_are_normalised_as_floats():
