@@ -40,7 +40,7 @@ from agent.sparcad.inputs import without_radar  # noqa: E402
 from agent.sparcad.model import SparcAdModel  # noqa: E402
 from agent.sparcad.train import TrainConfig  # noqa: E402
 from agent.sparcad.validation import VALIDATION_SEED, validate  # noqa: E402
-from bench.results import CHECKPOINTS, AgentRun, drive_against, file_hash  # noqa: E402
+from bench.results import CHECKPOINTS, AgentRun, drive_against, start_checkpoint_script  # noqa: E402
 from sim.types import Observation, Plan  # noqa: E402
 
 logger = logging.getLogger("bench.radar_ablation")
@@ -128,11 +128,7 @@ def main(argv: list[str] | None = None) -> None:
     args = parser.parse_args(argv)
     if args.suite and (args.with_radar is None or args.out is None):
         parser.error("--suite needs --with-radar RUN_DIR and --out DIR")
-    logging.basicConfig(level=logging.INFO, format="%(message)s", stream=sys.stdout)
-    logging.getLogger("agent").setLevel(logging.ERROR)
-    torch.set_num_threads(args.threads)
-    digest = file_hash(args.checkpoint) if args.checkpoint.is_file() else "missing"
-    logger.info("checkpoint %s (%s), %d held-out sequences", args.checkpoint, digest, args.sequences)
+    start_checkpoint_script(args.checkpoint, args.sequences, args.threads)
     results = open_loop(args.checkpoint, args.data, args.sequences)
     names = ["det_mAP", "det_mAVE", "map_mAP", "plan_L2_1s", "plan_L2_2s", "plan_L2_3s", "plan_collision_3s"]
     logger.info("| inputs | %s |", " | ".join(names))
@@ -148,15 +144,9 @@ def main(argv: list[str] | None = None) -> None:
     )
     if args.suite:
         run = AgentRun("C+R, radar taken away", "bench.radar_ablation:RadarBlindAgent", args.checkpoint)
-        blind, seeing, diff = drive_against(
-            run, args.suite, args.out, args.with_radar, args.workers, args.threads, "--with-radar"
+        drive_against(
+            run, args.suite, args.out, args.with_radar, args.workers, args.threads, "--with-radar", "radar"
         )
-        logger.info(
-            "%s closed loop: DS %.2f (SR %.1f %%) without radar, %.2f (SR %.1f %%) with it; without - with, "
-            "paired by route: %+.2f [%.2f, %.2f] over %d routes",
-            args.suite, blind["DS"], blind["SR"], seeing["DS"], seeing["SR"],
-            diff.mean, diff.low, diff.high, diff.routes,
-        )  # fmt: skip
 
 
 if __name__ == "__main__":

@@ -46,7 +46,7 @@ from agent.sparcad.det_head import X, Y  # noqa: E402
 from agent.sparcad.model import ModelOutput, SparcAdModel  # noqa: E402
 from agent.sparcad.train import TrainConfig  # noqa: E402
 from agent.sparcad.validation import VALIDATION_SEED, plan_metrics  # noqa: E402
-from bench.results import CHECKPOINTS, AgentRun, drive_against, file_hash  # noqa: E402
+from bench.results import CHECKPOINTS, AgentRun, drive_against, file_hash, start_checkpoint_script  # noqa: E402
 from eval.openloop import greedy_match  # noqa: E402
 
 logger = logging.getLogger("bench.rescoring")
@@ -206,11 +206,7 @@ def main(argv: list[str] | None = None) -> None:
         parser.error("--suite needs --with-rescoring RUN_DIR and --out DIR")
     if args.sequences < 1:
         parser.error("--sequences must be at least 1")
-    logging.basicConfig(level=logging.INFO, format="%(message)s", stream=sys.stdout)
-    logging.getLogger("agent").setLevel(logging.ERROR)
-    torch.set_num_threads(args.threads)
-    digest = file_hash(args.checkpoint) if args.checkpoint.is_file() else "missing"
-    logger.info("checkpoint %s (%s), %d held-out sequences", args.checkpoint, digest, args.sequences)
+    start_checkpoint_script(args.checkpoint, args.sequences, args.threads)
     if args.calibrate is not None:
         calibrate(args.checkpoint, args.data, args.sequences, args.calibrate, args.out)
         return
@@ -224,15 +220,16 @@ def main(argv: list[str] | None = None) -> None:
     )  # fmt: skip
     if args.suite:
         run = AgentRun("without rescoring", "bench.rescoring:NoRescoringAgent", args.checkpoint)
-        without, shipped, diff = drive_against(
-            run, args.suite, args.out, args.with_rescoring, args.workers, args.threads, "--with-rescoring"
+        drive_against(
+            run,
+            args.suite,
+            args.out,
+            args.with_rescoring,
+            args.workers,
+            args.threads,
+            "--with-rescoring",
+            "the rescoring",
         )
-        logger.info(
-            "%s closed loop: DS %.2f (SR %.1f %%) without the rescoring, %.2f (SR %.1f %%) with it; "
-            "without - with, paired by route: %+.2f [%.2f, %.2f] over %d routes",
-            args.suite, without["DS"], without["SR"], shipped["DS"], shipped["SR"],
-            diff.mean, diff.low, diff.high, diff.routes,
-        )  # fmt: skip
 
 
 if __name__ == "__main__":

@@ -31,7 +31,7 @@ sys.path.insert(0, str(ROOT))
 
 from agent.registry import make_agent  # noqa: E402
 from eval.cli import resolve_suite  # noqa: E402
-from eval.paired import PairedDifference, TooFewRoutes, paired_difference  # noqa: E402
+from eval.paired import TooFewRoutes, paired_difference  # noqa: E402
 from eval.results import load_metric_info, load_records  # noqa: E402
 from eval.runner import RouteJob, plan_meta  # noqa: E402
 from eval.scoring import summarize  # noqa: E402
@@ -132,12 +132,31 @@ def closed_loop_row(run_dir: Path, spec: SuiteSpec, weathers: dict[str, str]) ->
     }
 
 
+def start_checkpoint_script(checkpoint: Path, sequences: int, threads: int) -> None:
+    """Logging to stdout (the agents' warnings silenced), torch's threads, and the checkpoint with its hash:
+    the start of the scripts that evaluate one checkpoint on held-out sequences."""
+    import torch  # as open_loop's imports: only the scripts that run a model in this process need torch
+
+    logging.basicConfig(level=logging.INFO, format="%(message)s", stream=sys.stdout)
+    logging.getLogger("agent").setLevel(logging.ERROR)
+    torch.set_num_threads(threads)
+    digest = file_hash(checkpoint) if checkpoint.is_file() else "missing"
+    logger.info("checkpoint %s (%s), %d held-out sequences", checkpoint, digest, sequences)
+
+
 def drive_against(
-    run: AgentRun, suite: str, out: Path, baseline: Path, workers: int, threads: int, baseline_flag: str
-) -> tuple[dict[str, object], dict[str, object], PairedDifference]:
-    """Drive `run` on `suite` into `out` (which resumes) and pair its driving score by route against the
-    run directory `baseline` of the same suite (named by the command-line flag `baseline_flag` in
-    errors): (run's row, baseline's row, run - baseline)."""
+    run: AgentRun,
+    suite: str,
+    out: Path,
+    baseline: Path,
+    workers: int,
+    threads: int,
+    baseline_flag: str,
+    without: str,
+) -> None:
+    """Drive `run` on `suite` into `out` (which resumes), pair its driving score by route against the run
+    directory `baseline` of the same suite (named by the command-line flag `baseline_flag` in errors) and
+    log both scores and run - baseline; `run` is the baseline's checkpoint `without` something."""
     drive(run, suite, out, workers, threads, None)
     spec = resolve_suite(suite)
     weathers = route_weathers(spec)
@@ -146,7 +165,12 @@ def drive_against(
         diff = paired_difference(row["DS_by_route"], baseline_row["DS_by_route"])
     except TooFewRoutes as exc:
         raise SystemExit(f"{baseline_flag} {baseline}: {exc}") from exc
-    return row, baseline_row, diff
+    logger.info(
+        "%s closed loop: DS %.2f (SR %.1f %%) without %s, %.2f (SR %.1f %%) with it; without - with, "
+        "paired by route: %+.2f [%.2f, %.2f] over %d routes",
+        suite, row["DS"], row["SR"], without, baseline_row["DS"], baseline_row["SR"],
+        diff.mean, diff.low, diff.high, diff.routes,
+    )  # fmt: skip
 
 
 def radar_against_camera(
