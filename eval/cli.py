@@ -253,6 +253,7 @@ def cmd_train(args: argparse.Namespace) -> int:
             config=args.config,
             radar=not args.no_radar,
             ego_status=not args.no_ego_status,
+            lead_head=args.lead_head,
             seed=args.seed,
             batch=args.batch,
             sequence_length=args.sequence_length,
@@ -351,6 +352,11 @@ def build_parser() -> argparse.ArgumentParser:
     trainer.add_argument("--no-radar", action="store_true", help="the camera-only twin")
     trainer.add_argument(
         "--no-ego-status", action="store_true", help="plan without the ego status (the paper's setting)"
+    )
+    trainer.add_argument(
+        "--lead-head",
+        action="store_true",
+        help="also regress the gap to and speed of the actor ahead from the ego query (ours; docs/model.md)",
     )
     trainer.add_argument("--data", required=True, help="a dataset directory written by collect")
     trainer.add_argument("--out", required=True, help="run directory (state, metrics, model checkpoint)")

@@ -26,10 +26,10 @@ from scipy.cluster.vq import kmeans2
 
 from agent.data import EpisodeLog
 from agent.sparcad.config import ModelConfig, get_config
-from agent.sparcad.det_head import COS, SIN, X, Y, Z, box_size_log, encode_boxes
+from agent.sparcad.det_head import COS, SIN, VX, L, W, X, Y, Z, box_size_log, encode_boxes
 from agent.sparcad.inputs import COMMAND_INDEX
 from sensors.observation import map_polyline_labels
-from sim.types import AGENT_HZ, Command
+from sim.types import AGENT_HZ, EGO_LWH, EGO_REAR_AXLE_TO_CENTRE, Command
 
 logger = logging.getLogger(__name__)
 
@@ -188,6 +188,32 @@ def frame_labels(log: EpisodeLog, t: int, cfg: ModelConfig) -> FrameLabels:
         ego_future=np.asarray(log.plan[t], dtype=np.float64),
         command=COMMAND_INDEX[Command(int(log.command[t]))],
     )
+
+
+LEAD_RANGE = 40.0
+# The ego's half width plus half a metre: an actor whose box reaches into this band is in the ego's way.
+LEAD_HALF_WIDTH = EGO_LWH[1] / 2 + 0.5
+EGO_FRONT = EGO_REAR_AXLE_TO_CENTRE + EGO_LWH[0] / 2
+
+
+def lead_label(boxes: np.ndarray) -> np.ndarray:
+    """(3,) the lead actor of encoded ego-frame boxes (N, 11): gap (m) from the ego's front to the nearest
+    point of the nearest box ahead whose extent reaches within LEAD_HALF_WIDTH of the ego's axis, capped
+    at LEAD_RANGE; that actor's speed along the ego's heading (m/s, 0 when none); 1 if there is one.
+
+    "Ahead in the lane" is the straight band along the ego's heading: on a bend it misses a lead beyond the
+    curve, the price of a label that needs no lane matching.
+    """
+    width, length = np.exp(boxes[:, W]), np.exp(boxes[:, L])
+    sin, cos = np.abs(boxes[:, SIN]), np.abs(boxes[:, COS])
+    half_x = (length * cos + width * sin) / 2
+    half_y = (length * sin + width * cos) / 2
+    rear = boxes[:, X] - half_x - EGO_FRONT
+    ahead = (boxes[:, X] > EGO_FRONT) & (np.abs(boxes[:, Y]) - half_y < LEAD_HALF_WIDTH) & (rear < LEAD_RANGE)
+    if not ahead.any():
+        return np.array([LEAD_RANGE, 0.0, 0.0])
+    nearest = np.flatnonzero(ahead)[np.argmin(rear[ahead])]
+    return np.array([max(rear[nearest], 0.0), boxes[nearest, VX], 1.0])
 
 
 def kmeans_anchors(logs: list[EpisodeLog], cfg: ModelConfig, seed: int = 0, stride: int = 5) -> AnchorTables:

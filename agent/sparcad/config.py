@@ -33,6 +33,11 @@ def _layers(count: int, radar_first: bool = True) -> tuple[tuple[str, ...], ...]
     return (first,) + (rest,) * (count - 1)
 
 
+# Fields added after checkpoint format 1 was fixed, with the value that gives the model as it was before they
+# existed; a checkpoint header without them is read with these.
+ADDED_SINCE_VERSION_1: dict[str, Any] = {"lead_head": False}
+
+
 @dataclass(frozen=True)
 class ModelConfig:
     """Every size and switch of the model. Lengths in metres, times in seconds.
@@ -97,7 +102,11 @@ class ModelConfig:
     # Ego status (speed, longitudinal and lateral acceleration, yaw rate) added to the ego query, as
     # Bench2Drive's UniAD and VAD feed the CAN bus to their planners.
     ego_status: bool = True
-    # loss weights (SparseDrive's)
+    # Our addition, off in the paper's and the shipped configs: a head on the ego query that regresses the
+    # gap to the nearest actor ahead in the ego's lane and that actor's speed (planning supervision that
+    # asks the ego query for what radar measures directly; docs/model.md).
+    lead_head: bool = False
+    # loss weights (SparseDrive's; "lead" ours)
     loss_weights: dict[str, float] = field(
         default_factory=lambda: {
             "det_cls": 2.0,
@@ -109,6 +118,7 @@ class ModelConfig:
             "plan_cls": 0.5,
             "plan_reg": 1.0,
             "depth": 0.2,
+            "lead": 0.5,
         }
     )
 
@@ -190,6 +200,7 @@ class ModelConfig:
         unknown = sorted(set(data) - set(fields))
         if unknown:
             raise ConfigError(f"config field '{unknown[0]}' is not a model setting")
+        data = {**ADDED_SINCE_VERSION_1, **data}
         missing = sorted(set(fields) - set(data))
         if missing:
             raise ConfigError(f"config field '{missing[0]}' is missing")

@@ -29,7 +29,7 @@ import numpy as np
 import torch
 
 from agent.data import EpisodeLog
-from agent.sparcad.anchors import PLAN_DT, FrameLabels, frame_labels, to_ego_frame
+from agent.sparcad.anchors import PLAN_DT, FrameLabels, frame_labels, lead_label, to_ego_frame
 from agent.sparcad.config import ModelConfig
 from agent.sparcad.inputs import Inputs, collate, observation_to_inputs
 from agent.sparcad.losses import Targets
@@ -246,6 +246,7 @@ def _targets(labels: FrameLabels, depth: np.ndarray | None) -> Targets:
         ego_future=f32(labels.ego_future)[None],
         ego_future_mask=torch.ones(1, len(labels.ego_future), dtype=torch.bool),
         depth=None if depth is None else torch.from_numpy(depth)[None],
+        lead=f32(lead_label(labels.boxes))[None],
     )
 
 
@@ -313,6 +314,7 @@ def batch_targets(items: list[Targets]) -> Targets:
         ego_future=torch.cat([item.ego_future for item in items]),
         ego_future_mask=torch.cat([item.ego_future_mask for item in items]),
         depth=None if items[0].depth is None else torch.cat([item.depth for item in items]),
+        lead=None if items[0].lead is None else torch.cat([item.lead for item in items]),
     )
 
 

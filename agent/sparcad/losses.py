@@ -23,7 +23,7 @@ from scipy.optimize import linear_sum_assignment
 from torch.nn import functional as F
 
 from agent.sparcad.config import ModelConfig
-from agent.sparcad.motion import MotionOutput
+from agent.sparcad.motion import LEAD_GAP_SCALE, LEAD_SPEED_SCALE, MotionOutput
 
 if TYPE_CHECKING:
     from agent.sparcad.model import ModelOutput
@@ -41,7 +41,8 @@ class Targets:
     boxes (N, 11) encoded by det_head.encode_boxes; labels (N,) ActorKind; agent_future (N, T_f, 2)
     offsets of each box centre from its current position at 0.5 s steps, agent_future_mask (N, T_f);
     map_points (M, P, 2), map_labels (M,) map_head.MAP_CLASSES. Batched: ego_future (B, T_p, 2) rear-axle
-    positions at 0.5 s, ego_future_mask (B, T_p); depth (B, cams, H, W) metres, 0 where unknown, or None.
+    positions at 0.5 s, ego_future_mask (B, T_p); depth (B, cams, H, W) metres, 0 where unknown, or None;
+    lead (B, 3) anchors.lead_label (gap, speed, present), or None.
     """
 
     boxes: list[torch.Tensor]
@@ -53,6 +54,7 @@ class Targets:
     ego_future: torch.Tensor
     ego_future_mask: torch.Tensor
     depth: torch.Tensor | None = None
+    lead: torch.Tensor | None = None
 
     def to(self, device: torch.device | str) -> Targets:
         values = {}
@@ -222,6 +224,14 @@ def planning_loss(
     )
 
 
+def lead_loss(lead: torch.Tensor, gt: torch.Tensor, cfg: ModelConfig) -> torch.Tensor:
+    """lead (B, 2) predicted gap and speed; gt (B, 3) anchors.lead_label. L1 on the gap always (capped
+    at the range when no actor leads), on the speed where one does."""
+    gap = (lead[:, 0] - gt[:, 0]).abs() / LEAD_GAP_SCALE
+    speed = (lead[:, 1] - gt[:, 1]).abs() * gt[:, 2] / LEAD_SPEED_SCALE
+    return cfg.loss_weights["lead"] * (gap + speed).mean()
+
+
 def depth_loss(depth: list[torch.Tensor], gt: torch.Tensor, cfg: ModelConfig) -> torch.Tensor:
     """L1 on each level; the ground truth is min-pooled (nearest surface) over each feature cell."""
     gt = gt.flatten(0, 1)
@@ -251,6 +261,8 @@ def compute_losses(
             outputs.motion, assignment, num_queries, targets, cfg
         )
         losses["plan_cls"], losses["plan_reg"] = planning_loss(outputs.motion, command, targets, cfg)
+        if outputs.motion.lead is not None and targets.lead is not None:
+            losses["lead"] = lead_loss(outputs.motion.lead, targets.lead, cfg)
     if outputs.depth is not None and targets.depth is not None:
         losses["depth"] = depth_loss(outputs.depth, targets.depth, cfg)
     losses["total"] = torch.stack(list(losses.values())).sum()

@@ -38,17 +38,24 @@ EGO_STATUS_DIMS = 4
 # Ego status scaled to order one: speed by 10 m/s, accelerations by 3 m/s^2, yaw rate by 0.3 rad/s.
 EGO_STATUS_SCALE = (0.1, 1 / 3, 1 / 3, 1 / 0.3)
 
+# The lead head's output units, also its loss's: they bring the gap and speed errors to the size of the
+# plan's L1 in metres.
+LEAD_GAP_SCALE = 10.0
+LEAD_SPEED_SCALE = 5.0
+
 
 @dataclass
 class MotionOutput:
     """agent_index (B, K) into the detection instances; motion_cls (B, K, modes); motion_reg
-    (B, K, modes, T_f, 2); plan_cls (B, 3, modes); plan_reg (B, 3, modes, T_p, 2), ego frame."""
+    (B, K, modes, T_f, 2); plan_cls (B, 3, modes); plan_reg (B, 3, modes, T_p, 2), ego frame; lead (B, 2)
+    the lead actor's gap (m) and speed (m/s) with `cfg.lead_head`, else None."""
 
     agent_index: torch.Tensor
     motion_cls: torch.Tensor
     motion_reg: torch.Tensor
     plan_cls: torch.Tensor
     plan_reg: torch.Tensor
+    lead: torch.Tensor | None = None
 
 
 def ego_box() -> np.ndarray:
@@ -87,6 +94,8 @@ class MotionPlanningHead(nn.Module):
         self.motion_reg = nn.Sequential(*linear_relu_ln(c, 2, 2), nn.Linear(c, cfg.forecast_steps * 2))
         self.plan_cls = nn.Sequential(*linear_relu_ln(c, 1, 2), nn.Linear(c, 1))
         self.plan_reg = nn.Sequential(*linear_relu_ln(c, 2, 2), nn.Linear(c, cfg.plan_steps * 2))
+        if cfg.lead_head:
+            self.lead = nn.Sequential(*linear_relu_ln(c, 1, 2), nn.Linear(c, 2))
         self.queue = TemporalQueue(cfg.queue_length)
 
     def _make_op(self, op: str) -> nn.Module:
@@ -158,6 +167,7 @@ class MotionPlanningHead(nn.Module):
         )
 
         agents, ego = query[:, :-1], query[:, -1]
+        lead = self.lead(ego) * ego.new_tensor([LEAD_GAP_SCALE, LEAD_SPEED_SCALE]) if cfg.lead_head else None
         sin, cos = agent_box[..., SIN, None, None], agent_box[..., COS, None, None]
         anchor = self.motion_anchor[None, None]
         rotated = torch.stack(
@@ -175,7 +185,7 @@ class MotionPlanningHead(nn.Module):
         plan_cls = self.plan_cls(plan_query)[..., 0]
         plan_steps = self.plan_reg(plan_query).view(b, cfg.num_commands, cfg.plan_modes, cfg.plan_steps, 2)
         plan_reg = self.plan_anchor[None] + plan_steps.cumsum(dim=-2)
-        return MotionOutput(agent_index, motion_cls, motion_reg, plan_cls, plan_reg)
+        return MotionOutput(agent_index, motion_cls, motion_reg, plan_cls, plan_reg, lead)
 
 
 def _headings(traj: torch.Tensor, start: torch.Tensor, still: float = 0.1) -> torch.Tensor:

@@ -69,6 +69,7 @@ class TrainConfig:
     config: str = "small"
     radar: bool = True
     ego_status: bool = True
+    lead_head: bool = False
     seed: int = 0
     batch: int = 2
     sequence_length: int = 4
@@ -118,7 +119,9 @@ class TrainConfig:
         return self.stage1_steps + self.stage2_steps
 
     def model_config(self) -> ModelConfig:
-        return dataclasses.replace(get_config(self.config, self.radar), ego_status=self.ego_status)
+        return dataclasses.replace(
+            get_config(self.config, self.radar), ego_status=self.ego_status, lead_head=self.lead_head
+        )
 
     def stage(self, step: int) -> int:
         return 1 if step < self.stage1_steps else 2

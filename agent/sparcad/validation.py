@@ -82,6 +82,7 @@ def validate(
     span = cfg.validation_length
     det_pred, det_true, map_pred, map_true = [], [], [], []
     plans, truths, futures = [], [], []
+    lead_errors = []
     first_plans, last_plans, transforms = [], [], []
     loss_sum, loss_count = 0.0, 0
     # Held-out sequences are drawn uniformly, standing ticks included: the metrics describe the data as it is.
@@ -119,6 +120,9 @@ def validate(
                 truths.append(labels.ego_future)
                 futures.append(sample.future)
                 sequence_plans.append(plan)
+                if outputs.motion.lead is not None:
+                    lead = outputs.motion.lead[0].numpy()
+                    lead_errors.append(lead_error(lead, sample.targets.lead[0].numpy()))
         if with_motion and span - 1 == PLAN_TICKS:
             first_plans.append(sequence_plans[0])
             last_plans.append(sequence_plans[-1])
@@ -143,4 +147,15 @@ def validate(
             tpc = trajectory_consistency(np.array(first_plans), np.array(last_plans), np.array(transforms), 1)
             for horizon, value in tpc.items():
                 metrics[f"plan_TPC_{horizon:g}s"] = float(value)
+    if lead_errors:
+        gap, speed = np.array(lead_errors).T
+        metrics["lead_gap_MAE"] = float(np.mean(gap))
+        metrics["lead_speed_MAE"] = float(np.nanmean(speed)) if np.isfinite(speed).any() else float("nan")
     return metrics
+
+
+def lead_error(lead: np.ndarray, gt: np.ndarray) -> tuple[float, float]:
+    """Absolute gap error (m) and, where an actor leads, speed error (m/s; NaN where none) of a lead
+    prediction (2,) against anchors.lead_label (3,)."""
+    speed = abs(float(lead[1] - gt[1])) if gt[2] > 0 else float("nan")
+    return abs(float(lead[0] - gt[0])), speed

@@ -169,4 +169,5 @@ def synthetic_targets(cfg: ModelConfig, batch: int = 1, seed: int = 0) -> Target
         ego_future=ego_future,
         ego_future_mask=torch.ones(batch, cfg.plan_steps, dtype=torch.bool),
         depth=depth[None, None].repeat(batch, cfg.num_cams, 1, 1).clone(),
+        lead=torch.tensor([[12.0, 4.0, 1.0]]).repeat(batch, 1),
     )

@@ -40,8 +40,14 @@ def test_named_configs_have_the_issue_sizes():
 
 
 def test_config_round_trips_through_json():
-    cfg = paper(radar=False)
+    cfg = dataclasses.replace(paper(radar=False), lead_head=True)
     assert ModelConfig.from_dict(json.loads(json.dumps(cfg.to_dict()))) == cfg
+
+
+def test_a_header_from_before_the_lead_head_reads_as_without_it():
+    data = dataclasses.replace(small(), lead_head=True).to_dict()
+    del data["lead_head"]
+    assert ModelConfig.from_dict(data) == small()
 
 
 @pytest.mark.parametrize(

@@ -204,12 +204,15 @@ def _two_frames(model, cfg):
     return model(second, with_depth=True), second
 
 
-def test_gradients_reach_every_parameter():
-    cfg = tiny_config(True)
+@pytest.mark.parametrize("lead_head", [False, True])
+def test_gradients_reach_every_parameter(lead_head):
+    cfg = dataclasses.replace(tiny_config(True), lead_head=lead_head)
     torch.manual_seed(0)
     model = SparcAdModel(cfg).train()
     out, inputs = _two_frames(model, cfg)
-    compute_losses(out, inputs.command, synthetic_targets(cfg, seed=1), cfg)["total"].backward()
+    losses = compute_losses(out, inputs.command, synthetic_targets(cfg, seed=1), cfg)
+    assert ("lead" in losses) == lead_head
+    losses["total"].backward()
     missing = [n for n, p in model.named_parameters() if p.grad is None or not p.grad.abs().sum() > 0]
     assert not missing
 
