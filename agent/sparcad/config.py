@@ -106,7 +106,7 @@ class ModelConfig:
     # gap to the nearest actor ahead in the ego's lane and that actor's speed (planning supervision that
     # asks the ego query for what radar measures directly; docs/model.md).
     lead_head: bool = False
-    # loss weights (SparseDrive's; "lead" ours)
+    # loss weights (SparseDrive's)
     loss_weights: dict[str, float] = field(
         default_factory=lambda: {
             "det_cls": 2.0,
@@ -118,7 +118,6 @@ class ModelConfig:
             "plan_cls": 0.5,
             "plan_reg": 1.0,
             "depth": 0.2,
-            "lead": 0.5,
         }
     )
 

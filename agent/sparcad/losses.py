@@ -224,12 +224,16 @@ def planning_loss(
     )
 
 
-def lead_loss(lead: torch.Tensor, gt: torch.Tensor, cfg: ModelConfig) -> torch.Tensor:
+# Not in ModelConfig.loss_weights, whose keys every checkpoint header written before the lead head fixes.
+LEAD_WEIGHT = 0.5
+
+
+def lead_loss(lead: torch.Tensor, gt: torch.Tensor) -> torch.Tensor:
     """lead (B, 2) predicted gap and speed; gt (B, 3) anchors.lead_label. L1 on the gap always (capped
-    at the range when no actor leads), on the speed where one does."""
+    at the range when no actor leads), on the speed where one does; weighted by LEAD_WEIGHT."""
     gap = (lead[:, 0] - gt[:, 0]).abs() / LEAD_GAP_SCALE
     speed = (lead[:, 1] - gt[:, 1]).abs() * gt[:, 2] / LEAD_SPEED_SCALE
-    return cfg.loss_weights["lead"] * (gap + speed).mean()
+    return LEAD_WEIGHT * (gap + speed).mean()
 
 
 def depth_loss(depth: list[torch.Tensor], gt: torch.Tensor, cfg: ModelConfig) -> torch.Tensor:
@@ -262,7 +266,7 @@ def compute_losses(
         )
         losses["plan_cls"], losses["plan_reg"] = planning_loss(outputs.motion, command, targets, cfg)
         if outputs.motion.lead is not None and targets.lead is not None:
-            losses["lead"] = lead_loss(outputs.motion.lead, targets.lead, cfg)
+            losses["lead"] = lead_loss(outputs.motion.lead, targets.lead)
     if outputs.depth is not None and targets.depth is not None:
         losses["depth"] = depth_loss(outputs.depth, targets.depth, cfg)
     losses["total"] = torch.stack(list(losses.values())).sum()

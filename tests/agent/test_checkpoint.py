@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import pickle
 import struct
+from pathlib import Path
 
 import pytest
 import torch
@@ -13,6 +14,8 @@ from sparcad_helpers import synthetic_inputs, tiny_config
 
 from agent.sparcad.checkpoint import CheckpointError, Provenance, load_checkpoint, read_info, save_checkpoint
 from agent.sparcad.model import SparcAdModel
+
+REPO = Path(__file__).resolve().parents[2]
 
 PROVENANCE = Provenance(
     data="runs/collect-smoke", command="train --steps 3", seed=7, steps=3, wall_time_s=1.5
@@ -168,3 +171,11 @@ def test_loading_never_unpickles(saved, monkeypatch):
     monkeypatch.setattr(pickle, "loads", refuse)
     monkeypatch.setattr(torch, "load", refuse)
     load_checkpoint(saved[1])
+
+
+@pytest.mark.parametrize(("name", "radar"), [("sparcad_small", True), ("camera_only_small", False)])
+def test_shipped_checkpoints_load_as_trained(name, radar):
+    # Their headers predate later config fields; they must read as the models they were trained as.
+    _, info = load_checkpoint(REPO / "checkpoints" / f"{name}.safetensors", radar=radar)
+    assert info.config.radar is radar and not info.config.lead_head
+    assert info.provenance.steps == 1200

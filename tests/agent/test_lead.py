@@ -10,9 +10,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from agent.sparcad.anchors import EGO_FRONT, LEAD_HALF_WIDTH, LEAD_RANGE, lead_label
-from agent.sparcad.config import small
 from agent.sparcad.det_head import encode_boxes
-from agent.sparcad.losses import lead_loss
+from agent.sparcad.losses import LEAD_WEIGHT, lead_loss
 
 
 def _boxes(rows: list[tuple[float, float, float, float, float, float]]) -> np.ndarray:
@@ -87,9 +86,8 @@ def test_lead_label_matches_a_brute_force_over_box_corners(rows):
 
 
 def test_lead_loss_by_hand():
-    cfg = small()
     pred = torch.tensor([[12.0, 3.0], [35.0, 7.0]])
     gt = torch.tensor([[10.0, 5.0, 1.0], [40.0, 0.0, 0.0]])
     # Gap errors 2 and 5 m over 10 m; the speed error 2 m/s over 5 m/s counts only where an actor leads.
-    expected = cfg.loss_weights["lead"] * ((0.2 + 0.4) + 0.5) / 2
-    assert lead_loss(pred, gt, cfg).item() == pytest.approx(expected)
+    expected = LEAD_WEIGHT * ((0.2 + 0.4) + 0.5) / 2
+    assert lead_loss(pred, gt).item() == pytest.approx(expected)
