@@ -254,6 +254,7 @@ def cmd_train(args: argparse.Namespace) -> int:
             radar=not args.no_radar,
             ego_status=not args.no_ego_status,
             lead_head=args.lead_head,
+            ego_radar=args.ego_radar,
             seed=args.seed,
             batch=args.batch,
             sequence_length=args.sequence_length,
@@ -357,6 +358,11 @@ def build_parser() -> argparse.ArgumentParser:
         "--lead-head",
         action="store_true",
         help="also regress the gap to and speed of the actor ahead from the ego query (ours; docs/model.md)",
+    )
+    trainer.add_argument(
+        "--ego-radar",
+        action="store_true",
+        help="the ego query also attends to the radar points (ours; no effect with --no-radar)",
     )
     trainer.add_argument("--data", required=True, help="a dataset directory written by collect")
     trainer.add_argument("--out", required=True, help="run directory (state, metrics, model checkpoint)")

@@ -13,11 +13,25 @@ from typing import Any
 
 DET_OPS = ("radar", "temporal", "self", "deformable", "ffn", "norm", "refine")
 MAP_OPS = DET_OPS
-MOTION_OPS = ("temporal", "agent_agent", "agent_map", "ego_cross", "ffn", "norm")
+MOTION_OPS = ("temporal", "agent_agent", "agent_map", "ego_cross", "ego_radar", "ffn", "norm")
 # SparseDrive's motion-planning layer (temp_gnn, gnn, norm, cross_gnn, norm, ffn, norm) plus the ego's
 # cross-attention to the image features.
 MOTION_LAYER = ("temporal", "agent_agent", "norm", "agent_map", "norm", "ego_cross", "norm", "ffn", "norm")
-RADAR_OPS = ("radar",)
+# Ours (`sparc-sim train --ego-radar`): the ego query also aggregates the radar points around the ego
+# (range-adaptive, as the detection queries do; post-norm), after its image cross-attention.
+EGO_RADAR_LAYER = (
+    "temporal",
+    "agent_agent",
+    "norm",
+    "agent_map",
+    "norm",
+    "ego_cross",
+    "norm",
+    "ego_radar",
+    "ffn",
+    "norm",
+)
+RADAR_OPS = ("radar", "ego_radar")
 SERIAL_ORDERS = ("z", "z-trans", "hilbert", "hilbert-trans")
 
 
@@ -185,6 +199,13 @@ class ModelConfig:
         if self.radar:
             return layers
         return tuple(tuple(op for op in ops if op not in RADAR_OPS) for ops in layers)
+
+    @property
+    def motion_layer_ops(self) -> tuple[str, ...]:
+        """The operations of each motion-planning layer; radar operations dropped with radar off."""
+        if self.radar:
+            return self.motion_ops
+        return tuple(op for op in self.motion_ops if op not in RADAR_OPS)
 
     def with_radar(self, radar: bool) -> ModelConfig:
         return dataclasses.replace(self, radar=radar)

@@ -5,7 +5,10 @@ average pool of the front camera's stride-32 FPN map (after frustum fusion, so r
 embedding of the ego status when `cfg.ego_status`, and whose anchor is the ego box. Each layer runs
 `motion_ops`: temporal attention to the queue of past frames' queries (warped like boxes), agent-agent
 self-attention (ego included), agent-map cross-attention to the `motion_map` most confident map instances,
-and the ego's cross-attention to every camera's stride-32 features; FFN and norms between.
+and the ego's cross-attention to every camera's stride-32 features; with `ego_radar` (ours, radar configs)
+the ego query's range-adaptive aggregation of the radar points within the perception range; FFN and norms
+between. With `cfg.lead_head` (ours) the ego query after the layers also regresses the lead actor's gap and
+speed (anchors.lead_label).
 
 Outputs: for each agent `forecast_modes` trajectories of `forecast_steps` at 0.5 s (ego-frame offsets from
 the agent's centre) with mode logits; for the ego `plan_modes` plans of `plan_steps` for each of the 3
@@ -30,7 +33,7 @@ from agent.sparcad.config import ModelConfig
 from agent.sparcad.decoder import HeadOutput, Scene
 from agent.sparcad.det_head import COS, SIN, X, Y, decode_boxes, encode_boxes, warp_boxes
 from agent.sparcad.instance_bank import Frame, TemporalQueue
-from agent.sparcad.ops import FFN, Attention, InstanceAttention, linear_relu_ln
+from agent.sparcad.ops import FFN, Attention, InstanceAttention, RangeAdaptiveRadarAttention, linear_relu_ln
 from sim.types import EGO_LWH, EGO_REAR_AXLE_TO_CENTRE
 
 EGO_DIM_SCALE = 1.1
@@ -86,7 +89,7 @@ class MotionPlanningHead(nn.Module):
             self.ego_status_encoder = nn.Sequential(*linear_relu_ln(c, 1, 1, EGO_STATUS_DIMS))
         self.camera_embed = nn.Parameter(torch.randn(cfg.num_cams, c) * 0.02)
         self.layers = nn.ModuleList(
-            nn.ModuleList(self._make_op(op) for op in cfg.motion_ops) for _ in range(cfg.motion_layers)
+            nn.ModuleList(self._make_op(op) for op in cfg.motion_layer_ops) for _ in range(cfg.motion_layers)
         )
         self.mode_encoder = nn.Sequential(*linear_relu_ln(c, 1, 2, cfg.forecast_steps * 2))
         self.plan_encoder = nn.Sequential(*linear_relu_ln(c, 1, 2, cfg.plan_steps * 2))
@@ -106,6 +109,8 @@ class MotionPlanningHead(nn.Module):
             return FFN(c, self.cfg.ffn_ratio)
         if op == "ego_cross":
             return Attention(c, heads)
+        if op == "ego_radar":
+            return RangeAdaptiveRadarAttention(c, heads, self.cfg.perception_range)
         return InstanceAttention(c, heads)
 
     def reset(self) -> None:
@@ -142,8 +147,11 @@ class MotionPlanningHead(nn.Module):
         pos = torch.cat([agent_embed, box_encoder(ego_anchor)], dim=1)
         memory = self.queue.advance(scene.continues, scene.prev2cur, scene.dt, warp_boxes)
         memory_embed = None if memory is None else box_encoder(memory.anchor)
+        radar_range = None
+        if scene.radar_xyz is not None and "ego_radar" in cfg.motion_layer_ops:
+            radar_range = torch.linalg.vector_norm(scene.radar_xyz[..., :2], dim=-1)[:, None]  # (B, 1, P)
         for modules in self.layers:
-            for op, module in zip(cfg.motion_ops, modules, strict=True):
+            for op, module in zip(cfg.motion_layer_ops, modules, strict=True):
                 if op == "temporal":
                     if memory is not None:
                         query = module(query, pos, memory.feat, memory_embed, memory.mask)
@@ -154,6 +162,9 @@ class MotionPlanningHead(nn.Module):
                 elif op == "ego_cross":
                     ego = query[:, -1:]
                     ego = ego + module(ego + pos[:, -1:], tokens, tokens)
+                    query = torch.cat([query[:, :-1], ego], dim=1)
+                elif op == "ego_radar":
+                    ego = module(query[:, -1:], pos[:, -1:], scene.radar_feat, scene.radar_mask, radar_range)
                     query = torch.cat([query[:, :-1], ego], dim=1)
                 else:
                     query = module(query)

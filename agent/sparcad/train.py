@@ -38,7 +38,7 @@ from safetensors.torch import save_file
 
 from agent.sparcad.anchors import kmeans_anchors, load_anchors, save_anchors
 from agent.sparcad.checkpoint import Provenance, save_checkpoint
-from agent.sparcad.config import ModelConfig, get_config
+from agent.sparcad.config import EGO_RADAR_LAYER, ModelConfig, get_config
 from agent.sparcad.dataset import (
     LogCache,
     SequenceRenderer,
@@ -70,6 +70,7 @@ class TrainConfig:
     radar: bool = True
     ego_status: bool = True
     lead_head: bool = False
+    ego_radar: bool = False
     seed: int = 0
     batch: int = 2
     sequence_length: int = 4
@@ -119,8 +120,12 @@ class TrainConfig:
         return self.stage1_steps + self.stage2_steps
 
     def model_config(self) -> ModelConfig:
+        base = get_config(self.config, self.radar)
         return dataclasses.replace(
-            get_config(self.config, self.radar), ego_status=self.ego_status, lead_head=self.lead_head
+            base,
+            ego_status=self.ego_status,
+            lead_head=self.lead_head,
+            motion_ops=EGO_RADAR_LAYER if self.ego_radar else base.motion_ops,
         )
 
     def stage(self, step: int) -> int:

@@ -12,7 +12,7 @@ from torch.nn import functional as F
 
 from agent.sparcad import backbone
 from agent.sparcad.backbone import FPN, DepthHead, ResNet, add_upsampled
-from agent.sparcad.config import paper, small
+from agent.sparcad.config import EGO_RADAR_LAYER, paper, small
 from agent.sparcad.det_head import DetectionHead, decode_boxes, encode_boxes, warp_boxes
 from agent.sparcad.fusion import FrustumFusion
 from agent.sparcad.inputs import COMMAND_INDEX, ego_motion, observation_to_inputs, without_radar
@@ -149,10 +149,11 @@ class Poison:
 
 
 def test_radar_off_never_touches_radar():
-    cfg = tiny_config(False)
+    cfg = dataclasses.replace(tiny_config(False), motion_ops=EGO_RADAR_LAYER)
     model = SparcAdModel(cfg)
     assert not [name for name, _ in model.named_parameters() if "radar" in name or "fusion" in name]
     assert all("radar" not in ops for layer in (cfg.layer_ops("det"), cfg.layer_ops("map")) for ops in layer)
+    assert "ego_radar" not in cfg.motion_layer_ops
     inputs = dataclasses.replace(synthetic_inputs(cfg), radar=Poison(), radar_mask=Poison())
     model.decode(model(inputs), inputs.command)
     obs = dataclasses.replace(synthetic_observation(cfg), radar_points=Poison(), radar_fields=Poison())
@@ -204,14 +205,16 @@ def _two_frames(model, cfg):
     return model(second, with_depth=True), second
 
 
-@pytest.mark.parametrize("lead_head", [False, True])
-def test_gradients_reach_every_parameter(lead_head):
-    cfg = dataclasses.replace(tiny_config(True), lead_head=lead_head)
+@pytest.mark.parametrize("ours", [False, True])
+def test_gradients_reach_every_parameter(ours):
+    cfg = tiny_config(True)
+    if ours:  # the lead head and the ego's radar aggregation
+        cfg = dataclasses.replace(cfg, lead_head=True, motion_ops=EGO_RADAR_LAYER)
     torch.manual_seed(0)
     model = SparcAdModel(cfg).train()
     out, inputs = _two_frames(model, cfg)
     losses = compute_losses(out, inputs.command, synthetic_targets(cfg, seed=1), cfg)
-    assert ("lead" in losses) == lead_head
+    assert ("lead" in losses) == ours
     losses["total"].backward()
     missing = [n for n, p in model.named_parameters() if p.grad is None or not p.grad.abs().sum() > 0]
     assert not missing
