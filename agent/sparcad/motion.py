@@ -51,7 +51,8 @@ LEAD_SPEED_SCALE = 5.0
 class MotionOutput:
     """agent_index (B, K) into the detection instances; motion_cls (B, K, modes); motion_reg
     (B, K, modes, T_f, 2); plan_cls (B, 3, modes); plan_reg (B, 3, modes, T_p, 2), ego frame; lead (B, 2)
-    the lead actor's gap (m) and speed (m/s) with `cfg.lead_head`, else None."""
+    the lead actor's gap (m) and speed (m/s) with `cfg.lead_head`, else None; ego (B, C) the ego query after
+    the motion layers (what the plan modes are scored from, with the ego status added again)."""
 
     agent_index: torch.Tensor
     motion_cls: torch.Tensor
@@ -59,6 +60,7 @@ class MotionOutput:
     plan_cls: torch.Tensor
     plan_reg: torch.Tensor
     lead: torch.Tensor | None = None
+    ego: torch.Tensor | None = None
 
 
 def ego_box() -> np.ndarray:
@@ -196,7 +198,7 @@ class MotionPlanningHead(nn.Module):
         plan_cls = self.plan_cls(plan_query)[..., 0]
         plan_steps = self.plan_reg(plan_query).view(b, cfg.num_commands, cfg.plan_modes, cfg.plan_steps, 2)
         plan_reg = self.plan_anchor[None] + plan_steps.cumsum(dim=-2)
-        return MotionOutput(agent_index, motion_cls, motion_reg, plan_cls, plan_reg, lead)
+        return MotionOutput(agent_index, motion_cls, motion_reg, plan_cls, plan_reg, lead, query[:, -1])
 
 
 def _headings(traj: torch.Tensor, start: torch.Tensor, still: float = 0.1) -> torch.Tensor:

@@ -1,0 +1,222 @@
+"""Does the planner's ego query know where the lead actor is? A linear probe of its features.
+
+For each checkpoint the ego query after the motion layers (`MotionOutput.ego`, what the plan modes are
+scored from) is taken on `--train-sequences` sequences of the training episodes and on the held-out
+sequences that validation draws (6 ticks each, temporal memory carried as when driving). A ridge
+regression from those features to the lead gap (`anchors.lead_label`: metres to the nearest actor ahead in
+the ego's band, 40 when none) is fitted on the first and scored on the second, as mean absolute error
+over all held-out frames and over those with a lead. References in the same table: the best constant (the
+training frames' median), the checkpoint's own lead head where it has one, and a rule that reads no model,
+the nearest radar return in the ego's band (what the radar alone says about the gap).
+
+    python bench/lead_probe.py --data DATA --checkpoint CR.safetensors --checkpoint C.safetensors
+
+(docs/training.md, "What the ego query knows".)
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from agent.sparcad.anchors import EGO_FRONT, LEAD_HALF_WIDTH, LEAD_RANGE  # noqa: E402
+from agent.sparcad.checkpoint import CheckpointError, load_checkpoint  # noqa: E402
+from agent.sparcad.dataset import (  # noqa: E402
+    LogCache,
+    SequenceRenderer,
+    SequenceSampler,
+    episode_files,
+    split_episodes,
+)
+from agent.sparcad.model import SparcAdModel  # noqa: E402
+from agent.sparcad.train import TrainConfig  # noqa: E402
+from agent.sparcad.validation import VALIDATION_SEED  # noqa: E402
+from bench.results import file_hash  # noqa: E402
+
+logger = logging.getLogger("bench.lead_probe")
+
+RIDGE_PENALTIES = (0.1, 1.0, 10.0, 100.0, 1000.0)
+FOLDS = 5
+PROBE_SEED = 4_242
+
+
+@dataclass(frozen=True)
+class ProbeFrames:
+    """Per frame: ego features (N, C), the lead label (N, 3), the lead head's output (N, 2) or None, the
+    radar rule's gap (N,) or None, and which sequence each frame is from (N,)."""
+
+    features: np.ndarray
+    lead: np.ndarray
+    head: np.ndarray | None
+    radar_gap: np.ndarray | None
+    sequence: np.ndarray
+
+
+def radar_rule_gap(points: np.ndarray) -> float:
+    """The gap to the nearest radar return (P, 7: x, y, ...; ego frame) in the ego's band ahead, as
+    anchors.lead_label measures it for boxes; LEAD_RANGE when none."""
+    x, y = points[:, 0], points[:, 1]
+    gap = x - EGO_FRONT
+    ahead = (gap > 0) & (np.abs(y) < LEAD_HALF_WIDTH) & (gap < LEAD_RANGE)
+    return float(gap[ahead].min()) if ahead.any() else LEAD_RANGE
+
+
+def ridge_fit(x: np.ndarray, y: np.ndarray, penalty: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Standardised ridge regression: (mean, scale, weights with the intercept last)."""
+    mean, scale = x.mean(0), x.std(0) + 1e-6
+    z = np.column_stack([(x - mean) / scale, np.ones(len(x))])
+    reg = penalty * np.eye(z.shape[1])
+    reg[-1, -1] = 0.0
+    return mean, scale, np.linalg.solve(z.T @ z + reg, z.T @ y)
+
+
+def ridge_predict(model: tuple[np.ndarray, np.ndarray, np.ndarray], x: np.ndarray) -> np.ndarray:
+    mean, scale, w = model
+    return np.column_stack([(x - mean) / scale, np.ones(len(x))]) @ w
+
+
+def choose_penalty(x: np.ndarray, y: np.ndarray, groups: np.ndarray) -> float:
+    """The ridge penalty with the lowest mean absolute error over folds of whole sequences."""
+    fold = groups % FOLDS
+    errors = []
+    for penalty in RIDGE_PENALTIES:
+        err = [
+            np.abs(ridge_predict(ridge_fit(x[fold != k], y[fold != k], penalty), x[fold == k]) - y[fold == k])
+            for k in range(FOLDS)
+            if (fold == k).any() and (fold != k).any()
+        ]
+        errors.append(np.concatenate(err).mean())
+    return RIDGE_PENALTIES[int(np.argmin(errors))]
+
+
+def collect(
+    model: SparcAdModel,
+    renderer: SequenceRenderer,
+    sampler: SequenceSampler,
+    seed: int,
+    sequences: int,
+    length: int,
+) -> ProbeFrames:
+    features, leads, heads, radar, sequence = [], [], [], [], []
+    with torch.no_grad():
+        for k in range(sequences):
+            samples = renderer.render(sampler.ref(seed, k), length, 1, with_depth=False)
+            model.reset_memory()
+            for sample in samples:
+                motion = model(sample.inputs).motion
+                features.append(motion.ego[0].numpy())
+                leads.append(sample.targets.lead[0].numpy())
+                if motion.lead is not None:
+                    heads.append(motion.lead[0].numpy())
+                if sample.inputs.radar is not None:
+                    radar.append(radar_rule_gap(sample.inputs.radar[0][sample.inputs.radar_mask[0]].numpy()))
+                sequence.append(k)
+    return ProbeFrames(
+        features=np.array(features),
+        lead=np.array(leads),
+        head=np.array(heads) if heads else None,
+        radar_gap=np.array(radar) if radar else None,
+        sequence=np.array(sequence),
+    )
+
+
+def mae(pred: np.ndarray, truth: np.ndarray, lead: np.ndarray) -> tuple[float, float]:
+    """Mean absolute gap error over all frames and over those with a lead."""
+    err = np.abs(pred - truth)
+    present = lead[:, 2] > 0
+    return float(err.mean()), float(err[present].mean()) if present.any() else float("nan")
+
+
+def probe(checkpoint: Path, data: Path, train_sequences: int, held_out_sequences: int) -> dict[str, object]:
+    cfg = TrainConfig(data=str(data))
+    train_files, held_out = split_episodes(episode_files(data), cfg.validation_fraction)
+    try:
+        model = load_checkpoint(checkpoint)[0].eval()
+    except CheckpointError as exc:
+        raise SystemExit(f"--checkpoint: {exc}") from None
+    length = cfg.validation_length
+    train_logs, held_logs = LogCache(train_files), LogCache(held_out)
+    fit = collect(
+        model,
+        SequenceRenderer(model.cfg, train_logs),
+        SequenceSampler(train_logs.standing, length),
+        PROBE_SEED,
+        train_sequences,
+        length,
+    )
+    test = collect(
+        model,
+        SequenceRenderer(model.cfg, held_logs),
+        SequenceSampler(held_logs.standing, length),
+        cfg.seed + VALIDATION_SEED,
+        held_out_sequences,
+        length,
+    )
+    penalty = choose_penalty(fit.features, fit.lead[:, 0], fit.sequence)
+    linear = ridge_predict(ridge_fit(fit.features, fit.lead[:, 0], penalty), test.features)
+    truth = test.lead[:, 0]
+    row: dict[str, object] = {
+        "checkpoint": file_hash(checkpoint),
+        "radar": model.cfg.radar,
+        "frames": [len(fit.lead), len(test.lead)],
+        "leads_held_out": int((test.lead[:, 2] > 0).sum()),
+        "penalty": penalty,
+        "constant": mae(np.full_like(truth, np.median(fit.lead[:, 0])), truth, test.lead),
+        "ego_probe": mae(linear, truth, test.lead),
+    }
+    if test.head is not None:
+        row["lead_head"] = mae(test.head[:, 0], truth, test.lead)
+    if test.radar_gap is not None:
+        row["radar_rule"] = mae(test.radar_gap, truth, test.lead)
+    return row
+
+
+def _cell(value: object) -> str:
+    return "-" if value is None else f"{value[0]:.2f} / {value[1]:.2f}"
+
+
+def markdown(rows: list[dict[str, object]]) -> str:
+    lines = [
+        "| checkpoint | radar | constant | linear probe of the ego query | its lead head | nearest radar "
+        "return in the band |",
+        "|---|---|---|---|---|---|",
+    ]
+    for row in rows:
+        cells = " | ".join(_cell(row.get(k)) for k in ("constant", "ego_probe", "lead_head", "radar_rule"))
+        lines.append(f"| {row['checkpoint']} | {'C+R' if row['radar'] else 'C'} | {cells} |")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--data", type=Path, required=True, help="a dataset written by sparc-sim collect")
+    parser.add_argument("--checkpoint", type=Path, action="append", required=True, help="repeatable")
+    parser.add_argument("--train-sequences", type=int, default=60, help="training sequences for the fit")
+    parser.add_argument("--sequences", type=int, default=24, help="held-out sequences (6 ticks each)")
+    parser.add_argument("--out", type=Path, help="also write the rows as JSON here")
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(message)s", stream=sys.stdout)
+    logging.getLogger("agent").setLevel(logging.ERROR)
+    torch.set_num_threads(1)
+    rows = []
+    for checkpoint in args.checkpoint:
+        rows.append(probe(checkpoint, args.data, args.train_sequences, args.sequences))
+        logger.info("%s: %s", checkpoint, json.dumps(rows[-1]))
+    logger.info("gap MAE in metres, all held-out frames / frames with a lead:\n%s", markdown(rows))
+    if args.out:
+        tmp = args.out.with_suffix(".tmp")
+        tmp.write_text(json.dumps(rows, indent=2) + "\n")
+        tmp.replace(args.out)
+
+
+if __name__ == "__main__":
+    main()
