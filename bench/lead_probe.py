@@ -6,8 +6,10 @@ sequences that validation draws (6 ticks each, temporal memory carried as when d
 regression from those features to the lead gap (`anchors.lead_label`: metres to the nearest actor ahead in
 the ego's band, 40 when none) is fitted on the first and scored on the second, as mean absolute error
 over all held-out frames and over those with a lead. References in the same table: the best constant (the
-training frames' median), the checkpoint's own lead head where it has one, and a rule that reads no model,
-the nearest radar return in the ego's band (what the radar alone says about the gap).
+training frames' median), the same ridge probe of the ego status input alone (speed, accelerations, yaw
+rate: how much of the gap the ego's own motion gives away, a standing ego being often behind something),
+the checkpoint's own lead head where it has one, and a rule that reads no model, the nearest radar return
+in the ego's band.
 
     python bench/lead_probe.py --data DATA --checkpoint CR.safetensors --checkpoint C.safetensors
 
@@ -51,10 +53,11 @@ PROBE_SEED = 4_242
 
 @dataclass(frozen=True)
 class ProbeFrames:
-    """Per frame: ego features (N, C), the lead label (N, 3), the lead head's output (N, 2) or None, the
-    radar rule's gap (N,) or None, and which sequence each frame is from (N,)."""
+    """Per frame: ego features (N, C), the ego status input (N, 4), the lead label (N, 3), the lead head's
+    output (N, 2) or None, the radar rule's gap (N,) or None, and which sequence each frame is from (N,)."""
 
     features: np.ndarray
+    status: np.ndarray
     lead: np.ndarray
     head: np.ndarray | None
     radar_gap: np.ndarray | None
@@ -106,7 +109,7 @@ def collect(
     sequences: int,
     length: int,
 ) -> ProbeFrames:
-    features, leads, heads, radar, sequence = [], [], [], [], []
+    features, status, leads, heads, radar, sequence = [], [], [], [], [], []
     with torch.no_grad():
         for k in range(sequences):
             samples = renderer.render(sampler.ref(seed, k), length, 1, with_depth=False)
@@ -114,6 +117,7 @@ def collect(
             for sample in samples:
                 motion = model(sample.inputs).motion
                 features.append(motion.ego[0].numpy())
+                status.append(sample.inputs.ego_status[0].numpy())
                 leads.append(sample.targets.lead[0].numpy())
                 if motion.lead is not None:
                     heads.append(motion.lead[0].numpy())
@@ -122,6 +126,7 @@ def collect(
                 sequence.append(k)
     return ProbeFrames(
         features=np.array(features),
+        status=np.array(status),
         lead=np.array(leads),
         head=np.array(heads) if heads else None,
         radar_gap=np.array(radar) if radar else None,
@@ -161,9 +166,14 @@ def probe(checkpoint: Path, data: Path, train_sequences: int, held_out_sequences
         held_out_sequences,
         length,
     )
-    penalty = choose_penalty(fit.features, fit.lead[:, 0], fit.sequence)
-    linear = ridge_predict(ridge_fit(fit.features, fit.lead[:, 0], penalty), test.features)
     truth = test.lead[:, 0]
+
+    def linear_probe(train_x: np.ndarray, test_x: np.ndarray) -> tuple[float, np.ndarray]:
+        penalty = choose_penalty(train_x, fit.lead[:, 0], fit.sequence)
+        return penalty, ridge_predict(ridge_fit(train_x, fit.lead[:, 0], penalty), test_x)
+
+    penalty, linear = linear_probe(fit.features, test.features)
+    _, from_status = linear_probe(fit.status, test.status)
     row: dict[str, object] = {
         "checkpoint": file_hash(checkpoint),
         "radar": model.cfg.radar,
@@ -172,6 +182,7 @@ def probe(checkpoint: Path, data: Path, train_sequences: int, held_out_sequences
         "penalty": penalty,
         "constant": mae(np.full_like(truth, np.median(fit.lead[:, 0])), truth, test.lead),
         "ego_probe": mae(linear, truth, test.lead),
+        "status_probe": mae(from_status, truth, test.lead),
     }
     if test.head is not None:
         row["lead_head"] = mae(test.head[:, 0], truth, test.lead)
@@ -186,12 +197,14 @@ def _cell(value: object) -> str:
 
 def markdown(rows: list[dict[str, object]]) -> str:
     lines = [
-        "| checkpoint | radar | constant | linear probe of the ego query | its lead head | nearest radar "
-        "return in the band |",
-        "|---|---|---|---|---|---|",
+        "| checkpoint | radar | constant | linear probe of the ego status | linear probe of the ego query | "
+        "its lead head | nearest radar return in the band |",
+        "|---|---|---|---|---|---|---|",
     ]
     for row in rows:
-        cells = " | ".join(_cell(row.get(k)) for k in ("constant", "ego_probe", "lead_head", "radar_rule"))
+        cells = " | ".join(
+            _cell(row.get(k)) for k in ("constant", "status_probe", "ego_probe", "lead_head", "radar_rule")
+        )
         lines.append(f"| {row['checkpoint']} | {'C+R' if row['radar'] else 'C'} | {cells} |")
     return "\n".join(lines)
 
