@@ -12,6 +12,9 @@ the checkpoint's own lead head where it has one, and a rule that reads no model,
 in the ego's band.
 
     python bench/lead_probe.py --data DATA --checkpoint CR.safetensors --checkpoint C.safetensors
+    python bench/lead_probe.py --data DATA --pair CR1 C1 --pair CR2 C2 ...
+
+With `--pair`s it also gives C+R - C of the ego-query probe's error over the pairs, with a 95 % t-interval.
 
 (docs/training.md, "What the ego query knows".)
 """
@@ -31,7 +34,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from agent.sparcad.anchors import EGO_FRONT, LEAD_HALF_WIDTH, LEAD_RANGE  # noqa: E402
-from agent.sparcad.checkpoint import CheckpointError, load_checkpoint  # noqa: E402
+from agent.sparcad.checkpoint import CheckpointError, load_checkpoint, read_info  # noqa: E402
 from agent.sparcad.dataset import (  # noqa: E402
     LogCache,
     SequenceRenderer,
@@ -43,6 +46,7 @@ from agent.sparcad.model import SparcAdModel  # noqa: E402
 from agent.sparcad.train import TrainConfig  # noqa: E402
 from agent.sparcad.validation import VALIDATION_SEED  # noqa: E402
 from bench.results import file_hash  # noqa: E402
+from eval.paired import paired_difference  # noqa: E402
 
 logger = logging.getLogger("bench.lead_probe")
 
@@ -209,25 +213,66 @@ def markdown(rows: list[dict[str, object]]) -> str:
     return "\n".join(lines)
 
 
+def pair_summary(rows: list[dict[str, object]]) -> dict[str, float] | None:
+    """C+R - C of the ego-query probe's error (all frames) over rows given as (C+R, C) pairs in order."""
+    if len(rows) < 4:
+        return None
+    radar = {str(i): rows[2 * i]["ego_probe"][0] for i in range(len(rows) // 2)}
+    camera = {str(i): rows[2 * i + 1]["ego_probe"][0] for i in range(len(rows) // 2)}
+    d = paired_difference(radar, camera)
+    return {
+        "pairs": d.routes,
+        "radar_mean": float(np.mean(list(radar.values()))),
+        "camera_mean": float(np.mean(list(camera.values()))),
+        "mean": d.mean,
+        "low": d.low,
+        "high": d.high,
+        "radar_lower": d.second_higher,
+    }
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--data", type=Path, required=True, help="a dataset written by sparc-sim collect")
-    parser.add_argument("--checkpoint", type=Path, action="append", required=True, help="repeatable")
+    parser.add_argument("--checkpoint", type=Path, action="append", default=[], help="repeatable")
+    parser.add_argument(
+        "--pair", type=Path, nargs=2, action="append", default=[], metavar=("CR", "C"), help="repeatable"
+    )
     parser.add_argument("--train-sequences", type=int, default=60, help="training sequences for the fit")
     parser.add_argument("--sequences", type=int, default=24, help="held-out sequences (6 ticks each)")
     parser.add_argument("--out", type=Path, help="also write the rows as JSON here")
     args = parser.parse_args(argv)
+    if bool(args.checkpoint) == bool(args.pair):
+        parser.error("give either --checkpoint FILE (repeatable) or --pair CR C (repeatable)")
+    for radar, camera in args.pair:
+        for path, wanted in ((radar, True), (camera, False)):
+            try:
+                read_info(path, radar=wanted)
+            except CheckpointError as exc:
+                parser.error(f"--pair CR C: {exc}")
     logging.basicConfig(level=logging.INFO, format="%(message)s", stream=sys.stdout)
     logging.getLogger("agent").setLevel(logging.ERROR)
     torch.set_num_threads(1)
     rows = []
-    for checkpoint in args.checkpoint:
+    for checkpoint in args.checkpoint or [path for pair in args.pair for path in pair]:
         rows.append(probe(checkpoint, args.data, args.train_sequences, args.sequences))
         logger.info("%s: %s", checkpoint, json.dumps(rows[-1]))
     logger.info("gap MAE in metres, all held-out frames / frames with a lead:\n%s", markdown(rows))
+    summary = pair_summary(rows) if args.pair else None
+    if summary:
+        logger.info(
+            "ego-query probe, C+R - C over %d pairs: %+.2f m [%+.2f, %+.2f] (C+R %.2f, C %.2f, C+R lower %d)",
+            summary["pairs"],
+            summary["mean"],
+            summary["low"],
+            summary["high"],
+            summary["radar_mean"],
+            summary["camera_mean"],
+            summary["radar_lower"],
+        )
     if args.out:
         tmp = args.out.with_suffix(".tmp")
-        tmp.write_text(json.dumps(rows, indent=2) + "\n")
+        tmp.write_text(json.dumps({"rows": rows, "pairs": summary}, indent=2) + "\n")
         tmp.replace(args.out)
 
 

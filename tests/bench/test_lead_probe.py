@@ -11,7 +11,14 @@ import pytest
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
 from agent.sparcad.anchors import EGO_FRONT, LEAD_HALF_WIDTH, LEAD_RANGE  # noqa: E402
-from bench.lead_probe import choose_penalty, mae, radar_rule_gap, ridge_fit, ridge_predict  # noqa: E402
+from bench.lead_probe import (  # noqa: E402
+    choose_penalty,
+    mae,
+    pair_summary,
+    radar_rule_gap,
+    ridge_fit,
+    ridge_predict,
+)
 
 
 def test_ridge_recovers_a_linear_map_and_cross_validation_keeps_the_penalty_small():
@@ -40,3 +47,14 @@ def test_radar_rule_takes_the_nearest_return_in_the_band():
 def test_mae_over_all_frames_and_those_with_a_lead():
     lead = np.array([[10.0, 0.0, 1.0], [40.0, 0.0, 0.0]])
     assert mae(np.array([12.0, 37.0]), lead[:, 0], lead) == (pytest.approx(2.5), pytest.approx(2.0))
+
+
+def test_pair_summary_pairs_radar_rows_with_the_camera_row_after_them():
+    errors = [4.0, 7.0, 5.0, 6.0, 6.0, 6.5]  # C+R, C per pair: differences -3, -1, -0.5
+    rows = [{"ego_probe": (e, e)} for e in errors]
+    summary = pair_summary(rows)
+    assert summary["pairs"] == 3 and summary["radar_lower"] == 3
+    assert summary["mean"] == pytest.approx(-1.5)
+    assert (summary["radar_mean"], summary["camera_mean"]) == (pytest.approx(5.0), pytest.approx(6.5))
+    assert summary["low"] < -1.5 < summary["high"]
+    assert pair_summary(rows[:2]) is None
