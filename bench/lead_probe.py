@@ -2,7 +2,8 @@
 
 For each checkpoint the ego query after the motion layers (`MotionOutput.ego`, what the plan modes are
 scored from) is taken on `--train-sequences` sequences of the training episodes and on the held-out
-sequences that validation draws (6 ticks each, temporal memory carried as when driving). A ridge
+sequences that validation draws at seed 0 (6 ticks each, temporal memory carried as when driving), the
+same frames for every checkpoint. A ridge
 regression from those features to the lead gap (`anchors.lead_label`: metres to the nearest actor ahead in
 the ego's band, 40 when none) is fitted on the first and scored on the second, as mean absolute error
 over all held-out frames and over those with a lead. References in the same table: the best constant (the
@@ -92,7 +93,8 @@ def ridge_predict(model: tuple[np.ndarray, np.ndarray, np.ndarray], x: np.ndarra
 
 
 def choose_penalty(x: np.ndarray, y: np.ndarray, groups: np.ndarray) -> float:
-    """The ridge penalty with the lowest mean absolute error over folds of whole sequences."""
+    """The ridge penalty with the lowest mean absolute error over folds of whole sequences (two sequences
+    from one episode may fall in different folds; the held-out score does not depend on the folds)."""
     fold = groups % FOLDS
     errors = []
     for penalty in RIDGE_PENALTIES:
@@ -176,7 +178,7 @@ def probe(checkpoint: Path, data: Path, train_sequences: int, held_out_sequences
         penalty = choose_penalty(train_x, fit.lead[:, 0], fit.sequence)
         return penalty, ridge_predict(ridge_fit(train_x, fit.lead[:, 0], penalty), test_x)
 
-    penalty, linear = linear_probe(fit.features, test.features)
+    penalty, from_ego = linear_probe(fit.features, test.features)
     _, from_status = linear_probe(fit.status, test.status)
     row: dict[str, object] = {
         "checkpoint": file_hash(checkpoint),
@@ -185,7 +187,7 @@ def probe(checkpoint: Path, data: Path, train_sequences: int, held_out_sequences
         "leads_held_out": int((test.lead[:, 2] > 0).sum()),
         "penalty": penalty,
         "constant": mae(np.full_like(truth, np.median(fit.lead[:, 0])), truth, test.lead),
-        "ego_probe": mae(linear, truth, test.lead),
+        "ego_probe": mae(from_ego, truth, test.lead),
         "status_probe": mae(from_status, truth, test.lead),
     }
     if test.head is not None:
@@ -195,7 +197,7 @@ def probe(checkpoint: Path, data: Path, train_sequences: int, held_out_sequences
     return row
 
 
-def _cell(value: object) -> str:
+def _cell(value: tuple[float, float] | None) -> str:
     return "-" if value is None else f"{value[0]:.2f} / {value[1]:.2f}"
 
 
@@ -219,15 +221,15 @@ def pair_summary(rows: list[dict[str, object]]) -> dict[str, float] | None:
         return None
     radar = {str(i): rows[2 * i]["ego_probe"][0] for i in range(len(rows) // 2)}
     camera = {str(i): rows[2 * i + 1]["ego_probe"][0] for i in range(len(rows) // 2)}
-    d = paired_difference(radar, camera)
+    difference = paired_difference(radar, camera)
     return {
-        "pairs": d.routes,
+        "pairs": difference.routes,
         "radar_mean": float(np.mean(list(radar.values()))),
         "camera_mean": float(np.mean(list(camera.values()))),
-        "mean": d.mean,
-        "low": d.low,
-        "high": d.high,
-        "radar_lower": d.second_higher,
+        "mean": difference.mean,
+        "low": difference.low,
+        "high": difference.high,
+        "radar_lower": difference.second_higher,
     }
 
 

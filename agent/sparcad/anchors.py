@@ -190,6 +190,7 @@ def frame_labels(log: EpisodeLog, t: int, cfg: ModelConfig) -> FrameLabels:
     )
 
 
+# Beyond 40 m an actor ahead hardly shapes a 3 s plan at the routes' speeds; inside the perception range.
 LEAD_RANGE = 40.0
 # The ego's half width plus half a metre: an actor whose box reaches into this band is in the ego's way.
 LEAD_HALF_WIDTH = EGO_LWH[1] / 2 + 0.5

@@ -19,18 +19,8 @@ MOTION_OPS = ("temporal", "agent_agent", "agent_map", "ego_cross", "ego_radar", 
 MOTION_LAYER = ("temporal", "agent_agent", "norm", "agent_map", "norm", "ego_cross", "norm", "ffn", "norm")
 # Ours (`sparc-sim train --ego-radar`): the ego query also aggregates the radar points around the ego
 # (range-adaptive, as the detection queries do; post-norm), after its image cross-attention.
-EGO_RADAR_LAYER = (
-    "temporal",
-    "agent_agent",
-    "norm",
-    "agent_map",
-    "norm",
-    "ego_cross",
-    "norm",
-    "ego_radar",
-    "ffn",
-    "norm",
-)
+_AFTER_EGO_CROSS = MOTION_LAYER.index("ego_cross") + 2
+EGO_RADAR_LAYER = (*MOTION_LAYER[:_AFTER_EGO_CROSS], "ego_radar", *MOTION_LAYER[_AFTER_EGO_CROSS:])
 RADAR_OPS = ("radar", "ego_radar")
 SERIAL_ORDERS = ("z", "z-trans", "hilbert", "hilbert-trans")
 

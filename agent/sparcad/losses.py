@@ -230,7 +230,8 @@ LEAD_WEIGHT = 0.5
 
 def lead_loss(lead: torch.Tensor, gt: torch.Tensor) -> torch.Tensor:
     """lead (B, 2) predicted gap and speed; gt (B, 3) anchors.lead_label. L1 on the gap always (capped
-    at the range when no actor leads), on the speed where one does; weighted by LEAD_WEIGHT."""
+    at the range when no actor leads), on the speed where one does (both averaged over the batch, so the
+    speed term weighs more in batches with more leads); weighted by LEAD_WEIGHT."""
     gap = (lead[:, 0] - gt[:, 0]).abs() / LEAD_GAP_SCALE
     speed = (lead[:, 1] - gt[:, 1]).abs() * gt[:, 2] / LEAD_SPEED_SCALE
     return LEAD_WEIGHT * (gap + speed).mean()

@@ -52,7 +52,7 @@ class MotionOutput:
     """agent_index (B, K) into the detection instances; motion_cls (B, K, modes); motion_reg
     (B, K, modes, T_f, 2); plan_cls (B, 3, modes); plan_reg (B, 3, modes, T_p, 2), ego frame; lead (B, 2)
     the lead actor's gap (m) and speed (m/s) with `cfg.lead_head`, else None; ego (B, C) the ego query after
-    the motion layers (what the plan modes are scored from, with the ego status added again)."""
+    the motion layers, before the ego status is added again for the plan modes."""
 
     agent_index: torch.Tensor
     motion_cls: torch.Tensor
@@ -151,6 +151,7 @@ class MotionPlanningHead(nn.Module):
         memory_embed = None if memory is None else box_encoder(memory.anchor)
         radar_range = None
         if scene.radar_xyz is not None and "ego_radar" in cfg.motion_layer_ops:
+            # From the ego frame's origin (the rear axle), as the lead label and the plans measure.
             radar_range = torch.linalg.vector_norm(scene.radar_xyz[..., :2], dim=-1)[:, None]  # (B, 1, P)
         for modules in self.layers:
             for op, module in zip(cfg.motion_layer_ops, modules, strict=True):

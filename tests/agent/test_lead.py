@@ -12,6 +12,8 @@ from hypothesis import strategies as st
 from agent.sparcad.anchors import EGO_FRONT, LEAD_HALF_WIDTH, LEAD_RANGE, lead_label
 from agent.sparcad.det_head import encode_boxes
 from agent.sparcad.losses import LEAD_WEIGHT, lead_loss
+from agent.sparcad.train import TrainConfig
+from agent.sparcad.validation import lead_error
 
 
 def _boxes(rows: list[tuple[float, float, float, float, float, float]]) -> np.ndarray:
@@ -91,3 +93,17 @@ def test_lead_loss_by_hand():
     # Gap errors 2 and 5 m over 10 m; the speed error 2 m/s over 5 m/s counts only where an actor leads.
     expected = LEAD_WEIGHT * ((0.2 + 0.4) + 0.5) / 2
     assert lead_loss(pred, gt).item() == pytest.approx(expected)
+
+
+def test_lead_error_counts_the_speed_only_where_an_actor_leads():
+    assert lead_error(np.array([12.0, 3.0]), np.array([10.0, 5.0, 1.0])) == (2.0, 2.0)
+    gap, speed = lead_error(np.array([35.0, 3.0]), np.array([LEAD_RANGE, 0.0, 0.0]))
+    assert gap == pytest.approx(5.0) and np.isnan(speed)
+
+
+@pytest.mark.parametrize("radar", [True, False])
+def test_the_training_options_reach_the_model_config(radar):
+    plain = TrainConfig(data="d", radar=radar).model_config()
+    ours = TrainConfig(data="d", radar=radar, lead_head=True, ego_radar=True).model_config()
+    assert not plain.lead_head and "ego_radar" not in plain.motion_layer_ops
+    assert ours.lead_head and ("ego_radar" in ours.motion_layer_ops) == radar

@@ -20,7 +20,7 @@ from agent.sparcad.losses import compute_losses
 from agent.sparcad.map_head import warp_polylines
 from agent.sparcad.model import SparcAdModel
 from agent.sparcad.motion import MotionOutput, rescore_plans
-from agent.sparcad.ops import FeatureMaps, torch_threads
+from agent.sparcad.ops import FeatureMaps, RangeAdaptiveRadarAttention, torch_threads
 from agent.sparcad.radar_encoder import RadarEncoder
 from sim.types import Command
 
@@ -154,6 +154,7 @@ def test_radar_off_never_touches_radar():
     assert not [name for name, _ in model.named_parameters() if "radar" in name or "fusion" in name]
     assert all("radar" not in ops for layer in (cfg.layer_ops("det"), cfg.layer_ops("map")) for ops in layer)
     assert "ego_radar" not in cfg.motion_layer_ops
+    assert not [m for m in model.modules() if isinstance(m, RangeAdaptiveRadarAttention)]
     inputs = dataclasses.replace(synthetic_inputs(cfg), radar=Poison(), radar_mask=Poison())
     model.decode(model(inputs), inputs.command)
     obs = dataclasses.replace(synthetic_observation(cfg), radar_points=Poison(), radar_fields=Poison())
