@@ -46,7 +46,7 @@ from agent.sparcad.dataset import (  # noqa: E402
 from agent.sparcad.model import SparcAdModel  # noqa: E402
 from agent.sparcad.train import TrainConfig  # noqa: E402
 from agent.sparcad.validation import VALIDATION_SEED  # noqa: E402
-from bench.results import file_hash  # noqa: E402
+from bench.results import file_hash, start_model_script  # noqa: E402
 from eval.paired import paired_difference  # noqa: E402
 
 logger = logging.getLogger("bench.lead_probe")
@@ -151,7 +151,7 @@ def probe(checkpoint: Path, data: Path, train_sequences: int, held_out_sequences
     cfg = TrainConfig(data=str(data))
     train_files, held_out = split_episodes(episode_files(data), cfg.validation_fraction)
     try:
-        model = load_checkpoint(checkpoint)[0].eval()
+        model = load_checkpoint(checkpoint)[0]
     except CheckpointError as exc:
         raise SystemExit(f"--checkpoint: {exc}") from None
     length = cfg.validation_length
@@ -252,9 +252,7 @@ def main(argv: list[str] | None = None) -> None:
                 read_info(path, radar=wanted)
             except CheckpointError as exc:
                 parser.error(f"--pair CR C: {exc}")
-    logging.basicConfig(level=logging.INFO, format="%(message)s", stream=sys.stdout)
-    logging.getLogger("agent").setLevel(logging.ERROR)
-    torch.set_num_threads(1)
+    start_model_script(1)
     rows = []
     for checkpoint in args.checkpoint or [path for pair in args.pair for path in pair]:
         rows.append(probe(checkpoint, args.data, args.train_sequences, args.sequences))

@@ -132,14 +132,20 @@ def closed_loop_row(run_dir: Path, spec: SuiteSpec, weathers: dict[str, str]) ->
     }
 
 
-def start_checkpoint_script(checkpoint: Path, sequences: int, threads: int) -> None:
-    """Logging to stdout (the agents' warnings silenced), torch's threads, and the checkpoint with its hash:
-    the start of the scripts that evaluate one checkpoint on held-out sequences."""
+def start_model_script(threads: int) -> None:
+    """Logging to stdout (the agents' warnings silenced) and torch's threads: the start of the scripts that
+    run a model in their own process."""
     import torch  # as open_loop's imports: only the scripts that run a model in this process need torch
 
     logging.basicConfig(level=logging.INFO, format="%(message)s", stream=sys.stdout)
     logging.getLogger("agent").setLevel(logging.ERROR)
     torch.set_num_threads(threads)
+
+
+def start_checkpoint_script(checkpoint: Path, sequences: int, threads: int) -> None:
+    """start_model_script, then the checkpoint with its hash: the start of the scripts that evaluate one
+    checkpoint on held-out sequences."""
+    start_model_script(threads)
     digest = file_hash(checkpoint) if checkpoint.is_file() else "missing"
     logger.info("checkpoint %s (%s), %d held-out sequences", checkpoint, digest, sequences)
 

@@ -183,19 +183,18 @@ class ModelConfig:
     def decoder_layers(self) -> int:
         return len(self.det_ops)
 
+    def _built(self, ops: tuple[str, ...]) -> tuple[str, ...]:
+        """ops as built: radar operations dropped with radar off."""
+        return ops if self.radar else tuple(op for op in ops if op not in RADAR_OPS)
+
     def layer_ops(self, kind: str) -> tuple[tuple[str, ...], ...]:
         """The decoder operations of `kind` ('det' or 'map'); radar operations dropped with radar off."""
-        layers = self.det_ops if kind == "det" else self.map_ops
-        if self.radar:
-            return layers
-        return tuple(tuple(op for op in ops if op not in RADAR_OPS) for ops in layers)
+        return tuple(self._built(ops) for ops in (self.det_ops if kind == "det" else self.map_ops))
 
     @property
     def motion_layer_ops(self) -> tuple[str, ...]:
         """The operations of each motion-planning layer; radar operations dropped with radar off."""
-        if self.radar:
-            return self.motion_ops
-        return tuple(op for op in self.motion_ops if op not in RADAR_OPS)
+        return self._built(self.motion_ops)
 
     def with_radar(self, radar: bool) -> ModelConfig:
         return dataclasses.replace(self, radar=radar)

@@ -90,8 +90,9 @@ class MotionPlanningHead(nn.Module):
         if cfg.ego_status:
             self.ego_status_encoder = nn.Sequential(*linear_relu_ln(c, 1, 1, EGO_STATUS_DIMS))
         self.camera_embed = nn.Parameter(torch.randn(cfg.num_cams, c) * 0.02)
+        self.layer_ops = cfg.motion_layer_ops
         self.layers = nn.ModuleList(
-            nn.ModuleList(self._make_op(op) for op in cfg.motion_layer_ops) for _ in range(cfg.motion_layers)
+            nn.ModuleList(self._make_op(op) for op in self.layer_ops) for _ in range(cfg.motion_layers)
         )
         self.mode_encoder = nn.Sequential(*linear_relu_ln(c, 1, 2, cfg.forecast_steps * 2))
         self.plan_encoder = nn.Sequential(*linear_relu_ln(c, 1, 2, cfg.plan_steps * 2))
@@ -150,11 +151,11 @@ class MotionPlanningHead(nn.Module):
         memory = self.queue.advance(scene.continues, scene.prev2cur, scene.dt, warp_boxes)
         memory_embed = None if memory is None else box_encoder(memory.anchor)
         radar_range = None
-        if scene.radar_xyz is not None and "ego_radar" in cfg.motion_layer_ops:
+        if scene.radar_xyz is not None and "ego_radar" in self.layer_ops:
             # From the ego frame's origin (the rear axle), as the lead label and the plans measure.
             radar_range = torch.linalg.vector_norm(scene.radar_xyz[..., :2], dim=-1)[:, None]  # (B, 1, P)
         for modules in self.layers:
-            for op, module in zip(cfg.motion_layer_ops, modules, strict=True):
+            for op, module in zip(self.layer_ops, modules, strict=True):
                 if op == "temporal":
                     if memory is not None:
                         query = module(query, pos, memory.feat, memory_embed, memory.mask)
