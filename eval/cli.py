@@ -262,6 +262,7 @@ def cmd_train(args: argparse.Namespace) -> int:
             stage2_steps=args.stage2_steps,
             lr=args.lr,
             standing_weight=args.standing_weight,
+            braking_weight=args.braking_weight,
             epoch_steps=args.epoch_steps,
             checkpoint_minutes=args.checkpoint_minutes,
             validation_sequences=args.validation_sequences,
@@ -378,6 +379,13 @@ def build_parser() -> argparse.ArgumentParser:
         type=float,
         default=0.1,
         help="how often sequences where the expert stands still are drawn, relative to the rest (0.1)",
+    )
+    trainer.add_argument(
+        "--braking-weight",
+        type=float,
+        default=1.0,
+        help="how often sequences where the expert brakes (mean deceleration over its plan of at least "
+        "1 m/s^2) are drawn, relative to the rest (default 1: as often)",
     )
     trainer.add_argument("--epoch-steps", type=int, default=300, help="validate every this many steps")
     trainer.add_argument("--validation-sequences", type=int, default=12, help="held-out sequences")

@@ -12,7 +12,9 @@ of (seed, sequence number), so a run that stops at a sequence boundary resumes e
 
 The expert stands still in about a quarter of the ticks (waiting for a gap, behind a blocked lane), almost
 always with a plan that stays put; sequences starting there are drawn less often (`SequenceSampler`), so
-"slow now, so stay slow" is not the cheapest thing for the planner to learn.
+"slow now, so stay slow" is not the cheapest thing for the planner to learn. Sequences starting where the
+expert brakes (for a lead, a light, a turn) can be drawn more often: those are the ticks where the plan
+departs from the ego's own speed, so only the scene explains them.
 
 Episodes are split into training and held-out validation episodes by a hash of the episode id.
 """
@@ -105,22 +107,39 @@ def standing_ticks(speed: np.ndarray, plan: np.ndarray) -> np.ndarray:
     return (speed < STANDING_SPEED) & (np.linalg.norm(plan[:, -1], axis=-1) < STANDING_PLAN_REACH)
 
 
+BRAKING_DECELERATION = 1.0
+"""m/s^2: a moving expert whose plan falls short of its speed by at least this mean deceleration brakes."""
+
+
+def braking_ticks(speed: np.ndarray, plan: np.ndarray) -> np.ndarray:
+    """(T,) bool from speeds (T,) and expert plans (T, K, 2) at PLAN_DT: the expert moves and its plan ends
+    short of where its speed would carry it by at least a constant `BRAKING_DECELERATION` would take off
+    (reach < v t - a t^2 / 2 at the plan's horizon t; a plan that stops earlier is shorter still)."""
+    horizon = plan.shape[1] * PLAN_DT
+    reach = np.linalg.norm(plan[:, -1], axis=-1)
+    return (speed >= STANDING_SPEED) & (reach < speed * horizon - 0.5 * BRAKING_DECELERATION * horizon**2)
+
+
 class LogCache:
     """Episode logs loaded on demand, the most recently used `size` kept in memory. `standing[e]` (T_e,)
-    marks the ticks of episode e where the expert stands and plans to stay."""
+    marks the ticks of episode e where the expert stands and plans to stay, `braking[e]` (T_e,) those
+    where it brakes."""
 
     def __init__(self, files: list[Path], size: int = 16) -> None:
         self.files = files
         self.size = size
         self._logs: OrderedDict[int, EpisodeLog] = OrderedDict()
-        self.standing = [self._standing(f) for f in files]
+        marks = [self._tick_marks(f) for f in files]
+        self.standing = [standing for standing, _ in marks]
+        self.braking = [braking for _, braking in marks]
         self.lengths = np.array([len(s) for s in self.standing], dtype=np.int64)
 
     @staticmethod
-    def _standing(path: Path) -> np.ndarray:
+    def _tick_marks(path: Path) -> tuple[np.ndarray, np.ndarray]:
         try:
             with np.load(path, allow_pickle=False) as z:
-                return standing_ticks(z["ego"][:, 3], z["plan"])
+                speed, plan = z["ego"][:, 3], z["plan"]
+                return standing_ticks(speed, plan), braking_ticks(speed, plan)
         except (OSError, ValueError, KeyError, IndexError) as exc:
             raise DataError(f"{path}: not a readable episode log ({exc})") from None
 
@@ -146,13 +165,32 @@ class SequenceRef:
 
 class SequenceSampler:
     """Draws sequence starts: every tick that can start a sequence of `span` ticks, with weight
-    `standing_weight` where `standing` marks it and 1 elsewhere. `standing[e]` is (T_e,) bool."""
+    `standing_weight` where `standing` marks it, `braking_weight` where `braking` marks it and 1
+    elsewhere. `standing[e]` and `braking[e]` are (T_e,) bool (no braking marks: none brakes)."""
 
-    def __init__(self, standing: list[np.ndarray], span: int, standing_weight: float = 1.0) -> None:
+    def __init__(
+        self,
+        standing: list[np.ndarray],
+        span: int,
+        standing_weight: float = 1.0,
+        braking: list[np.ndarray] | None = None,
+        braking_weight: float = 1.0,
+    ) -> None:
         if not 0.0 <= standing_weight <= 1.0:
             raise DataError(f"standing weight {standing_weight}: allowed 0 <= w <= 1")
+        if braking_weight < 1.0:
+            raise DataError(f"braking weight {braking_weight}: allowed w >= 1")
+        if braking is None:
+            braking = [np.zeros(len(s), dtype=bool) for s in standing]
         starts = [np.asarray(s[: max(len(s) - span, 0)], dtype=bool) for s in standing]
-        weights = np.concatenate([np.where(s, standing_weight, 1.0) for s in starts] + [np.zeros(0)])
+        braking_starts = [np.asarray(b[: len(s)], dtype=bool) for s, b in zip(starts, braking, strict=True)]
+        weights = np.concatenate(
+            [
+                np.where(s, standing_weight, 1.0) * np.where(b, braking_weight, 1.0)
+                for s, b in zip(starts, braking_starts, strict=True)
+            ]
+            + [np.zeros(0)]
+        )
         self.episode_of = np.repeat(np.arange(len(starts)), [len(s) for s in starts])
         self.start_of = np.concatenate([np.arange(len(s)) for s in starts] + [np.zeros(0, dtype=np.int64)])
         self.cumulative = np.cumsum(weights)

@@ -86,6 +86,7 @@ class TrainConfig:
     # The expert stands in ~25 % of the ticks, nearly always planning to stay; at full weight the
     # planner learnt to stay stopped once slow and never left a standstill in closed loop (docs/training.md).
     standing_weight: float = 0.1
+    braking_weight: float = 1.0
     validation_fraction: float = 0.05
     validation_sequences: int = 12
     validation_length: int = 6
@@ -112,6 +113,8 @@ class TrainConfig:
             raise TrainError("--validation-length must be at least 2 (consistency compares frames)")
         if not 0.0 < self.standing_weight <= 1.0:
             raise TrainError(f"--standing-weight is {self.standing_weight}: allowed 0 < w <= 1")
+        if not self.braking_weight >= 1.0:
+            raise TrainError(f"--braking-weight is {self.braking_weight}: allowed w >= 1")
         if not 0.0 <= self.validation_fraction < 1.0:
             raise TrainError(f"--validation-fraction is {self.validation_fraction}: allowed 0 <= f < 1")
 
@@ -296,7 +299,7 @@ def train(
     renderer = SequenceRenderer(model_cfg, logs)
     val_renderer = SequenceRenderer(model_cfg, LogCache(val_files)) if val_files else None
     span = (cfg.sequence_length - 1) * cfg.frame_interval + 1
-    sampler = SequenceSampler(logs.standing, span, cfg.standing_weight)
+    sampler = SequenceSampler(logs.standing, span, cfg.standing_weight, logs.braking, cfg.braking_weight)
     provenance_command = command or " ".join(shlex.quote(a) for a in sys.argv)
     started = time.monotonic() - state.elapsed_s
     last_save = time.monotonic()

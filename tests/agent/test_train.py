@@ -22,6 +22,7 @@ from agent.sparcad.dataset import (
     PLAN_TICKS,
     DataError,
     SequenceSampler,
+    braking_ticks,
     episode_files,
     future_boxes,
     relative_pose,
@@ -136,6 +137,8 @@ def test_bad_settings_are_one_line_errors(tmp_path, capsys):
         TrainConfig(data="x", validation_fraction=1.0)
     with pytest.raises(TrainError, match="--seed is -1: must be at least 0"):
         TrainConfig(data="x", seed=-1)
+    with pytest.raises(TrainError, match="--braking-weight is 0.5: allowed w >= 1"):
+        TrainConfig(data="x", braking_weight=0.5)
     (tmp_path / "empty").mkdir()
     code = main(["train", "--data", str(tmp_path / "empty"), "--out", str(tmp_path / "run")])
     err = capsys.readouterr().err.strip()
@@ -190,6 +193,29 @@ def test_standing_starts_are_drawn_in_proportion_to_their_weight():
     hits = sum(standing[0][sampler.ref(0, k).start] for k in range(draws))
     p = 6 / 76
     assert abs(hits / draws - p) < 4 * np.sqrt(p * (1 - p) / draws)
+
+
+def test_braking_starts_are_drawn_in_proportion_to_their_weight():
+    # 20 standing ticks at weight 0.5, 10 braking at 4 and 70 others: P(braking) = 40 / (10 + 40 + 70).
+    standing = [np.r_[np.ones(20, bool), np.zeros(80, bool), np.zeros(4, bool)]]
+    braking = [np.r_[np.zeros(20, bool), np.ones(10, bool), np.zeros(74, bool)]]
+    sampler = SequenceSampler(standing, 4, 0.5, braking, 4.0)
+    draws = 20000
+    hits = sum(braking[0][sampler.ref(0, k).start] for k in range(draws))
+    p = 40 / 120
+    assert abs(hits / draws - p) < 4 * np.sqrt(p * (1 - p) / draws)
+    with pytest.raises(DataError, match="braking weight 0.5"):
+        SequenceSampler(standing, 4, 0.5, braking, 0.5)
+
+
+def test_braking_ticks_against_constant_deceleration_plans():
+    # Over the plan's 3 s at 10 m/s: a constant speed reaches 30 m, 1 m/s^2 reaches 30 - 4.5 = 25.5 m.
+    def straight(reach):
+        return np.stack([np.linspace(reach / 6, reach, 6), np.zeros(6)], axis=-1)
+
+    speed = np.array([10.0, 10.0, 10.0, 10.0, 0.5])
+    plans = np.stack([straight(30.0), straight(25.6), straight(25.4), straight(0.0), straight(0.0)])
+    assert braking_ticks(speed, plans).tolist() == [False, False, True, True, False]
 
 
 def test_standing_ticks_need_both_a_standstill_and_a_plan_that_stays():
