@@ -145,6 +145,8 @@ def test_bad_settings_are_one_line_errors(tmp_path, capsys):
     assert code == 2 and len(err.splitlines()) == 1 and "no episode logs" in err and "empty" in err
     code = main(["train", "--config", "huge", "--data", str(tmp_path), "--out", str(tmp_path / "run")])
     assert code == 2 and "unknown model config 'huge'" in capsys.readouterr().err
+    code = main(["train", "--braking-weight", "0.5", "--data", str(tmp_path), "--out", str(tmp_path / "run")])
+    assert code == 2 and "--braking-weight is 0.5: allowed w >= 1" in capsys.readouterr().err
 
 
 def test_relative_pose_maps_world_points_between_ego_frames():
