@@ -384,8 +384,8 @@ def build_parser() -> argparse.ArgumentParser:
         "--braking-weight",
         type=float,
         default=1.0,
-        help="how often sequences where the expert brakes (mean deceleration over its plan of at least "
-        "1 m/s^2) are drawn, relative to the rest (default 1: as often)",
+        help="how often sequences where the expert brakes (its plan ends at least what a constant 1 m/s^2 "
+        "takes off short of its speed's 3 s) are drawn, relative to the rest (default 1: as often)",
     )
     trainer.add_argument("--epoch-steps", type=int, default=300, help="validate every this many steps")
     trainer.add_argument("--validation-sequences", type=int, default=12, help="held-out sequences")

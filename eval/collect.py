@@ -174,8 +174,16 @@ def collect(
         path = out / "episodes" / f"{spec.route_id}.npz"
         if path.exists():
             log = EpisodeLog.load(path)
+            outcome = log.info["outcome"]
             manifest["episodes"].append(
-                {"id": spec.route_id, "type": spec.type, "ticks": len(log), **log.info["outcome"]}
+                {
+                    "id": spec.route_id,
+                    "type": spec.type,
+                    "status": outcome["status"],
+                    "score": outcome["score"],
+                    "ticks": len(log),
+                    "simulation_ticks": outcome["ticks"],
+                }
             )
     (out / MANIFEST).write_text(json.dumps(manifest, indent=1, sort_keys=True))
     return manifest

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import hashlib
 import logging
+import math
 from collections import OrderedDict
 from dataclasses import dataclass
 from pathlib import Path
@@ -113,8 +114,9 @@ BRAKING_DECELERATION = 1.0
 
 def braking_ticks(speed: np.ndarray, plan: np.ndarray) -> np.ndarray:
     """(T,) bool from speeds (T,) and expert plans (T, K, 2) at PLAN_DT: the expert moves and its plan ends
-    short of where its speed would carry it by at least a constant `BRAKING_DECELERATION` would take off
-    (reach < v t - a t^2 / 2 at the plan's horizon t; a plan that stops earlier is shorter still)."""
+    short of where its speed would carry it by at least what a constant `BRAKING_DECELERATION` takes off
+    over the plan's horizon t (reach < v t - a t^2 / 2). Below a t / 2 (1.5 m/s) no plan falls that
+    short, so slow stops are not marked."""
     horizon = plan.shape[1] * PLAN_DT
     reach = np.linalg.norm(plan[:, -1], axis=-1)
     return (speed >= STANDING_SPEED) & (reach < speed * horizon - 0.5 * BRAKING_DECELERATION * horizon**2)
@@ -166,7 +168,7 @@ class SequenceRef:
 class SequenceSampler:
     """Draws sequence starts: every tick that can start a sequence of `span` ticks, with weight
     `standing_weight` where `standing` marks it, `braking_weight` where `braking` marks it and 1
-    elsewhere. `standing[e]` and `braking[e]` are (T_e,) bool (no braking marks: none brakes)."""
+    elsewhere. `standing[e]` and `braking[e]` are (T_e,) bool; `braking=None`: no tick brakes."""
 
     def __init__(
         self,
@@ -178,10 +180,12 @@ class SequenceSampler:
     ) -> None:
         if not 0.0 <= standing_weight <= 1.0:
             raise DataError(f"standing weight {standing_weight}: allowed 0 <= w <= 1")
-        if braking_weight < 1.0:
-            raise DataError(f"braking weight {braking_weight}: allowed w >= 1")
+        if not (math.isfinite(braking_weight) and braking_weight >= 1.0):
+            raise DataError(f"braking weight {braking_weight}: allowed finite w >= 1")
         if braking is None:
             braking = [np.zeros(len(s), dtype=bool) for s in standing]
+        if [len(b) for b in braking] != [len(s) for s in standing]:
+            raise DataError("braking and standing marks differ in episode count or length")
         starts = [np.asarray(s[: max(len(s) - span, 0)], dtype=bool) for s in standing]
         braking_starts = [np.asarray(b[: len(s)], dtype=bool) for s, b in zip(starts, braking, strict=True)]
         weights = np.concatenate(

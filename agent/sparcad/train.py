@@ -113,8 +113,8 @@ class TrainConfig:
             raise TrainError("--validation-length must be at least 2 (consistency compares frames)")
         if not 0.0 < self.standing_weight <= 1.0:
             raise TrainError(f"--standing-weight is {self.standing_weight}: allowed 0 < w <= 1")
-        if not self.braking_weight >= 1.0:
-            raise TrainError(f"--braking-weight is {self.braking_weight}: allowed w >= 1")
+        if not (math.isfinite(self.braking_weight) and self.braking_weight >= 1.0):
+            raise TrainError(f"--braking-weight is {self.braking_weight}: allowed finite w >= 1")
         if not 0.0 <= self.validation_fraction < 1.0:
             raise TrainError(f"--validation-fraction is {self.validation_fraction}: allowed 0 <= f < 1")
 

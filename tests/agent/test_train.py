@@ -137,7 +137,7 @@ def test_bad_settings_are_one_line_errors(tmp_path, capsys):
         TrainConfig(data="x", validation_fraction=1.0)
     with pytest.raises(TrainError, match="--seed is -1: must be at least 0"):
         TrainConfig(data="x", seed=-1)
-    with pytest.raises(TrainError, match="--braking-weight is 0.5: allowed w >= 1"):
+    with pytest.raises(TrainError, match="--braking-weight is 0.5: allowed finite w >= 1"):
         TrainConfig(data="x", braking_weight=0.5)
     (tmp_path / "empty").mkdir()
     code = main(["train", "--data", str(tmp_path / "empty"), "--out", str(tmp_path / "run")])
@@ -146,7 +146,7 @@ def test_bad_settings_are_one_line_errors(tmp_path, capsys):
     code = main(["train", "--config", "huge", "--data", str(tmp_path), "--out", str(tmp_path / "run")])
     assert code == 2 and "unknown model config 'huge'" in capsys.readouterr().err
     code = main(["train", "--braking-weight", "0.5", "--data", str(tmp_path), "--out", str(tmp_path / "run")])
-    assert code == 2 and "--braking-weight is 0.5: allowed w >= 1" in capsys.readouterr().err
+    assert code == 2 and "--braking-weight is 0.5: allowed finite w >= 1" in capsys.readouterr().err
 
 
 def test_relative_pose_maps_world_points_between_ego_frames():
@@ -206,8 +206,14 @@ def test_braking_starts_are_drawn_in_proportion_to_their_weight():
     hits = sum(braking[0][sampler.ref(0, k).start] for k in range(draws))
     p = 40 / 120
     assert abs(hits / draws - p) < 4 * np.sqrt(p * (1 - p) / draws)
-    with pytest.raises(DataError, match="braking weight 0.5"):
-        SequenceSampler(standing, 4, 0.5, braking, 0.5)
+    for bad in (0.5, float("nan"), float("inf")):
+        with pytest.raises(DataError, match="braking weight"):
+            SequenceSampler(standing, 4, 0.5, braking, bad)
+    with pytest.raises(DataError, match="differ in episode count or length"):
+        SequenceSampler(standing, 4, 0.5, [braking[0][:-1]], 4.0)
+    # Weight 1 is the sampler without braking marks, draw for draw (the shipped recipe).
+    plain, marked = SequenceSampler(standing, 4, 0.5), SequenceSampler(standing, 4, 0.5, braking, 1.0)
+    assert np.array_equal(plain.cumulative, marked.cumulative)
 
 
 def test_braking_ticks_against_constant_deceleration_plans():
@@ -215,9 +221,14 @@ def test_braking_ticks_against_constant_deceleration_plans():
     def straight(reach):
         return np.stack([np.linspace(reach / 6, reach, 6), np.zeros(6)], axis=-1)
 
-    speed = np.array([10.0, 10.0, 10.0, 10.0, 0.5])
-    plans = np.stack([straight(30.0), straight(25.6), straight(25.4), straight(0.0), straight(0.0)])
-    assert braking_ticks(speed, plans).tolist() == [False, False, True, True, False]
+    # At 2 m/s the bound is 6 - 4.5 = 1.5 m; below 1.5 m/s it is negative and nothing brakes.
+    speed = np.array([10.0, 10.0, 10.0, 10.0, 0.5, 2.0, 2.0, 1.4])
+    reaches = [30.0, 25.6, 25.4, 0.0, 0.0, 1.4, 1.6, 0.0]
+    plans = np.stack([straight(r) for r in reaches])
+    assert braking_ticks(speed, plans).tolist() == [False, False, True, True, False, True, False, False]
+    # The reach is the distance to the plan's end, not its forward coordinate.
+    bent = np.stack([straight(20.0)[:, 0], np.linspace(3.0, 18.0, 6)], axis=-1)
+    assert braking_ticks(np.array([10.0]), bent[None]).tolist() == [False]
 
 
 def test_standing_ticks_need_both_a_standstill_and_a_plan_that_stays():

@@ -48,6 +48,9 @@ def test_collection_is_deterministic_and_resumes(tmp_path):
         la = EpisodeLog.load(a / "episodes" / f"{random_variant(k).route_id}.npz")
         lb = EpisodeLog.load(b / "episodes" / f"{random_variant(k).route_id}.npz")
         assert np.array_equal(la.ego, lb.ego) and np.array_equal(la.plan, lb.plan)
+        # The manifest counts agent ticks (log rows at 10 Hz), not the 20 Hz simulation ticks.
+        assert manifest["episodes"][k]["ticks"] == len(lb)
+        assert manifest["episodes"][k]["simulation_ticks"] == lb.info["outcome"]["ticks"]
 
 
 def test_corrupt_episode_is_named(tmp_path):
