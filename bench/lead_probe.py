@@ -26,26 +26,20 @@ import argparse
 import json
 import logging
 import sys
+from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from agent.sparcad.anchors import EGO_FRONT, LEAD_HALF_WIDTH, LEAD_RANGE  # noqa: E402
 from agent.sparcad.checkpoint import CheckpointError, load_checkpoint, read_info  # noqa: E402
-from agent.sparcad.dataset import (  # noqa: E402
-    LogCache,
-    SequenceRenderer,
-    SequenceSampler,
-    episode_files,
-    split_episodes,
-)
-from agent.sparcad.model import SparcAdModel  # noqa: E402
+from agent.sparcad.dataset import LogCache, Sample, SequenceRenderer, episode_files, split_episodes  # noqa: E402
+from agent.sparcad.model import ModelOutput  # noqa: E402
 from agent.sparcad.train import TrainConfig  # noqa: E402
-from agent.sparcad.validation import VALIDATION_SEED  # noqa: E402
+from agent.sparcad.validation import VALIDATION_SEED, sequence_frames  # noqa: E402
 from bench.results import file_hash, start_model_script  # noqa: E402
 from eval.paired import paired_difference  # noqa: E402
 
@@ -107,29 +101,19 @@ def choose_penalty(x: np.ndarray, y: np.ndarray, groups: np.ndarray) -> float:
     return RIDGE_PENALTIES[int(np.argmin(errors))]
 
 
-def collect(
-    model: SparcAdModel,
-    renderer: SequenceRenderer,
-    sampler: SequenceSampler,
-    seed: int,
-    sequences: int,
-    length: int,
-) -> ProbeFrames:
+def probe_frames(frames: Iterable[tuple[int, Sample, ModelOutput]]) -> ProbeFrames:
+    """What the probe reads from each frame of `validation.sequence_frames`."""
     features, status, leads, heads, radar, sequence = [], [], [], [], [], []
-    with torch.no_grad():
-        for k in range(sequences):
-            samples = renderer.render(sampler.ref(seed, k), length, 1, with_depth=False)
-            model.reset_memory()
-            for sample in samples:
-                motion = model(sample.inputs).motion
-                features.append(motion.ego[0].numpy())
-                status.append(sample.inputs.ego_status[0].numpy())
-                leads.append(sample.targets.lead[0].numpy())
-                if motion.lead is not None:
-                    heads.append(motion.lead[0].numpy())
-                if sample.inputs.radar is not None:
-                    radar.append(radar_rule_gap(sample.inputs.radar[0][sample.inputs.radar_mask[0]].numpy()))
-                sequence.append(k)
+    for k, sample, outputs in frames:
+        motion = outputs.motion
+        features.append(motion.ego[0].numpy())
+        status.append(sample.inputs.ego_status[0].numpy())
+        leads.append(sample.targets.lead[0].numpy())
+        if motion.lead is not None:
+            heads.append(motion.lead[0].numpy())
+        if sample.inputs.radar is not None:
+            radar.append(radar_rule_gap(sample.inputs.radar[0][sample.inputs.radar_mask[0]].numpy()))
+        sequence.append(k)
     return ProbeFrames(
         features=np.array(features),
         status=np.array(status),
@@ -155,22 +139,11 @@ def probe(checkpoint: Path, data: Path, train_sequences: int, held_out_sequences
     except CheckpointError as exc:
         raise SystemExit(f"--checkpoint: {exc}") from None
     length = cfg.validation_length
-    train_logs, held_logs = LogCache(train_files), LogCache(held_out)
-    fit = collect(
-        model,
-        SequenceRenderer(model.cfg, train_logs),
-        SequenceSampler(train_logs.standing, length),
-        PROBE_SEED,
-        train_sequences,
-        length,
-    )
-    test = collect(
-        model,
-        SequenceRenderer(model.cfg, held_logs),
-        SequenceSampler(held_logs.standing, length),
-        cfg.seed + VALIDATION_SEED,
-        held_out_sequences,
-        length,
+    train_renderer = SequenceRenderer(model.cfg, LogCache(train_files))
+    held_renderer = SequenceRenderer(model.cfg, LogCache(held_out))
+    fit = probe_frames(sequence_frames(model, train_renderer, PROBE_SEED, train_sequences, length))
+    test = probe_frames(
+        sequence_frames(model, held_renderer, cfg.seed + VALIDATION_SEED, held_out_sequences, length)
     )
     truth = test.lead[:, 0]
 

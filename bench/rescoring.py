@@ -24,11 +24,9 @@ import argparse
 import dataclasses
 import logging
 import sys
-from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
-import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
@@ -36,16 +34,14 @@ from agent.sparcad.agent import SparcAdAgent  # noqa: E402
 from agent.sparcad.checkpoint import CheckpointError, CheckpointInfo, load_checkpoint, save_checkpoint  # noqa: E402
 from agent.sparcad.dataset import (  # noqa: E402
     LogCache,
-    Sample,
     SequenceRenderer,
-    SequenceSampler,
     episode_files,
     split_episodes,
 )
 from agent.sparcad.det_head import X, Y  # noqa: E402
-from agent.sparcad.model import ModelOutput, SparcAdModel  # noqa: E402
+from agent.sparcad.model import SparcAdModel  # noqa: E402
 from agent.sparcad.train import TrainConfig  # noqa: E402
-from agent.sparcad.validation import VALIDATION_SEED, plan_metrics  # noqa: E402
+from agent.sparcad.validation import held_out_frames, plan_metrics  # noqa: E402
 from bench.results import CHECKPOINTS, AgentRun, drive_against, file_hash, start_checkpoint_script  # noqa: E402
 from eval.openloop import greedy_match  # noqa: E402
 
@@ -60,21 +56,6 @@ class NoRescoringAgent(SparcAdAgent):
 
     def __init__(self, checkpoint: str | Path = CHECKPOINTS / "sparcad_small.safetensors") -> None:
         super().__init__(checkpoint, radar=None, device="auto")
-
-
-def held_out_frames(
-    model: SparcAdModel, renderer: SequenceRenderer, cfg: TrainConfig
-) -> Iterator[tuple[Sample, ModelOutput]]:
-    """Each held-out frame (the sequences validation reads, temporal memory carried through each) with the
-    model's outputs on it; no depth is rendered or predicted."""
-    sampler = SequenceSampler(renderer.logs.standing, cfg.validation_length)
-    with torch.no_grad():
-        for k in range(cfg.validation_sequences):
-            ref = sampler.ref(cfg.seed + VALIDATION_SEED, k)
-            samples = renderer.render(ref, cfg.validation_length, 1, with_depth=False)
-            model.reset_memory()
-            for sample in samples:
-                yield sample, model(sample.inputs, with_depth=False)
 
 
 def rescoring_activity(model: SparcAdModel, renderer: SequenceRenderer, cfg: TrainConfig) -> dict[str, float]:

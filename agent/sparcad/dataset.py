@@ -186,15 +186,12 @@ class SequenceSampler:
             braking = [np.zeros(len(s), dtype=bool) for s in standing]
         if [len(b) for b in braking] != [len(s) for s in standing]:
             raise DataError("braking and standing marks differ in episode count or length")
-        starts = [np.asarray(s[: max(len(s) - span, 0)], dtype=bool) for s in standing]
-        braking_starts = [np.asarray(b[: len(s)], dtype=bool) for s, b in zip(starts, braking, strict=True)]
-        weights = np.concatenate(
-            [
-                np.where(s, standing_weight, 1.0) * np.where(b, braking_weight, 1.0)
-                for s, b in zip(starts, braking_starts, strict=True)
-            ]
-            + [np.zeros(0)]
-        )
+        tick_weights = [
+            np.where(s, standing_weight, 1.0) * np.where(b, braking_weight, 1.0)
+            for s, b in zip(standing, braking, strict=True)
+        ]
+        starts = [w[: max(len(w) - span, 0)] for w in tick_weights]
+        weights = np.concatenate(starts + [np.zeros(0)])
         self.episode_of = np.repeat(np.arange(len(starts)), [len(s) for s in starts])
         self.start_of = np.concatenate([np.arange(len(s)) for s in starts] + [np.zeros(0, dtype=np.int64)])
         self.cumulative = np.cumsum(weights)

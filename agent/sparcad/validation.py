@@ -10,12 +10,20 @@ when they lie a whole plan step (0.5 s) apart.
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
 
-from agent.sparcad.dataset import PLAN_TICKS, FutureBoxes, SequenceRenderer, SequenceSampler, relative_pose
+from agent.sparcad.dataset import (
+    PLAN_TICKS,
+    FutureBoxes,
+    Sample,
+    SequenceRenderer,
+    SequenceSampler,
+    relative_pose,
+)
 from agent.sparcad.det_head import VX, VY, X, Y
 from agent.sparcad.losses import compute_losses
 from agent.sparcad.model import ModelOutput, SparcAdModel
@@ -35,6 +43,32 @@ if TYPE_CHECKING:
 
 # Held-out sequences are drawn with their own stream of sequence numbers.
 VALIDATION_SEED = 7_777
+
+
+def sequence_frames(
+    model: SparcAdModel, renderer: SequenceRenderer, seed: int, sequences: int, length: int
+) -> Iterator[tuple[int, Sample, ModelOutput]]:
+    """(k, frame, the model's outputs on it) for each frame of sequences k = 0 .. sequences - 1 of `length`
+    ticks, drawn uniformly at `seed` from the renderer's episodes, the temporal memory carried through
+    each sequence; no depth is rendered or predicted."""
+    sampler = SequenceSampler(renderer.logs.standing, length)
+    with torch.no_grad():
+        for k in range(sequences):
+            samples = renderer.render(sampler.ref(seed, k), length, 1, with_depth=False)
+            model.reset_memory()
+            for sample in samples:
+                yield k, sample, model(sample.inputs, with_depth=False)
+
+
+def held_out_frames(
+    model: SparcAdModel, renderer: SequenceRenderer, cfg: TrainConfig
+) -> Iterator[tuple[Sample, ModelOutput]]:
+    """Each frame of the sequences `validate` reads, with the model's outputs on it (`sequence_frames`)."""
+    frames = sequence_frames(
+        model, renderer, cfg.seed + VALIDATION_SEED, cfg.validation_sequences, cfg.validation_length
+    )
+    for _, sample, outputs in frames:
+        yield sample, outputs
 
 
 def _detections(outputs: ModelOutput) -> DetectionFrame:
