@@ -263,6 +263,7 @@ def cmd_train(args: argparse.Namespace) -> int:
             lr=args.lr,
             standing_weight=args.standing_weight,
             braking_weight=args.braking_weight,
+            ego_status_dropout=args.ego_status_dropout,
             epoch_steps=args.epoch_steps,
             checkpoint_minutes=args.checkpoint_minutes,
             validation_sequences=args.validation_sequences,
@@ -386,6 +387,13 @@ def build_parser() -> argparse.ArgumentParser:
         default=1.0,
         help="how often sequences where the expert brakes (its plan ends at least what a constant 1 m/s^2 "
         "takes off short of its speed's 3 s) are drawn, relative to the rest (default 1: as often)",
+    )
+    trainer.add_argument(
+        "--ego-status-dropout",
+        type=float,
+        default=0.0,
+        help="share of sequences whose planner is not shown the ego status, so it plans them from the "
+        "scene alone (default 0: every one is shown it)",
     )
     trainer.add_argument("--epoch-steps", type=int, default=300, help="validate every this many steps")
     trainer.add_argument("--validation-sequences", type=int, default=12, help="held-out sequences")

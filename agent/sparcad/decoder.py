@@ -40,8 +40,9 @@ NUM_LEVELS = 4
 class Scene:
     """Everything the heads read: the FPN levels of every camera, ego->pixel projections (B, M, 4, 4), the
     image size (W, H), radar features (B, P, C), positions (B, P, 3) and mask (B, P) or None with radar off,
-    the temporal inputs: continues (B,), prev2cur (B, 4, 4), dt (B,); ego_status (B, 4); and the torch
-    threads the deformable aggregation runs on (the rest of the heads runs on one: ops.torch_threads)."""
+    the temporal inputs: continues (B,), prev2cur (B, 4, 4), dt (B,); ego_status (B, 4) and
+    ego_status_known (B,) bool, None when every sample's status is shown; and the torch threads the
+    deformable aggregation runs on (the rest of the heads runs on one: ops.torch_threads)."""
 
     features: FeatureMaps
     projection: torch.Tensor
@@ -53,6 +54,7 @@ class Scene:
     prev2cur: torch.Tensor
     dt: torch.Tensor
     ego_status: torch.Tensor
+    ego_status_known: torch.Tensor | None
     threads: int
 
 

@@ -99,10 +99,16 @@ class SparcAdModel(nn.Module):
         )
 
     def forward(
-        self, inputs: Inputs, with_depth: bool | None = None, with_motion: bool = True
+        self,
+        inputs: Inputs,
+        with_depth: bool | None = None,
+        with_motion: bool = True,
+        ego_status_known: torch.Tensor | None = None,
     ) -> ModelOutput:
         """Run every part. Depth is predicted when training unless `with_depth` says otherwise; the motion
-        and planning head is skipped with `with_motion` False (the perception stage of training)."""
+        and planning head is skipped with `with_motion` False (the perception stage of training).
+        `ego_status_known` (B,) bool hides the ego status from the planner where False (training's
+        ego-status dropout); None shows it to every sample."""
         cfg = self.cfg
         b, m = inputs.images.shape[:2]
         images = inputs.images.flatten(0, 1).contiguous(memory_format=torch.channels_last)
@@ -131,6 +137,7 @@ class SparcAdModel(nn.Module):
             prev2cur=inputs.prev2cur,
             dt=inputs.dt,
             ego_status=inputs.ego_status,
+            ego_status_known=ego_status_known,
             threads=torch.get_num_threads(),
         )
         motion = None

@@ -32,6 +32,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch
 from safetensors import safe_open
 from safetensors.torch import save_file
@@ -54,6 +55,8 @@ from agent.sparcad.validation import validate
 logger = logging.getLogger(__name__)
 
 STATE_FORMAT = "sparc-sim/train-state-1"
+# Third entropy word of the ego-status draw; the sequence's own draw (SequenceSampler.ref) uses two.
+EGO_STATUS_STREAM = 1
 
 
 class TrainError(ValueError):
@@ -87,6 +90,9 @@ class TrainConfig:
     # planner learnt to stay stopped once slow and never left a standstill in closed loop (docs/training.md).
     standing_weight: float = 0.1
     braking_weight: float = 1.0
+    # The share of sequences whose planner is not shown the ego status, so that it must plan them from
+    # the scene; 0 shows it to every one (the recipe).
+    ego_status_dropout: float = 0.0
     validation_fraction: float = 0.05
     validation_sequences: int = 12
     validation_length: int = 6
@@ -115,6 +121,10 @@ class TrainConfig:
             raise TrainError(f"--standing-weight is {self.standing_weight}: allowed 0 < w <= 1")
         if not (math.isfinite(self.braking_weight) and self.braking_weight >= 1.0):
             raise TrainError(f"--braking-weight is {self.braking_weight}: allowed finite w >= 1")
+        if not 0.0 <= self.ego_status_dropout < 1.0:
+            raise TrainError(f"--ego-status-dropout is {self.ego_status_dropout}: allowed 0 <= p < 1")
+        if self.ego_status_dropout and not self.ego_status:
+            raise TrainError("--ego-status-dropout needs the ego status: it cannot go with --no-ego-status")
         if not 0.0 <= self.validation_fraction < 1.0:
             raise TrainError(f"--validation-fraction is {self.validation_fraction}: allowed 0 <= f < 1")
 
@@ -144,6 +154,12 @@ class TrainConfig:
             return self.lr * (k + 1) / self.warmup_steps
         span = max(length - self.warmup_steps, 1)
         return 0.5 * self.lr * (1 + math.cos(math.pi * (k - self.warmup_steps) / span))
+
+
+def ego_status_shown(seed: int, number: int, dropout: float) -> bool:
+    """Whether sequence `number` of a run with `seed` shows the planner the ego status. A pure function,
+    so a resumed run hides the same sequences; drawn apart from the sequence's choice (SequenceSampler)."""
+    return bool(np.random.default_rng([seed, number, EGO_STATUS_STREAM]).random() >= dropout)
 
 
 def make_optimizer(model: SparcAdModel, cfg: TrainConfig) -> torch.optim.AdamW:
@@ -304,6 +320,7 @@ def train(
     started = time.monotonic() - state.elapsed_s
     last_save = time.monotonic()
     streams: list = []
+    known: torch.Tensor | None = None
     model.train()
 
     def elapsed() -> float:
@@ -341,13 +358,16 @@ def train(
             number = step // cfg.sequence_length
             refs = [sampler.ref(cfg.seed, number * cfg.batch + b) for b in range(cfg.batch)]
             streams = [renderer.render(ref, cfg.sequence_length, cfg.frame_interval) for ref in refs]
+            if cfg.ego_status_dropout:
+                numbers = range(number * cfg.batch, (number + 1) * cfg.batch)
+                known = torch.tensor([ego_status_shown(cfg.seed, n, cfg.ego_status_dropout) for n in numbers])
             model.reset_memory()
         inputs, targets = batch_frame(streams, frame)
         stage = cfg.stage(step)
         lr = cfg.learning_rate(step)
         for group in optimizer.param_groups:
             group["lr"] = lr
-        outputs = model(inputs, with_depth=True, with_motion=stage == 2)
+        outputs = model(inputs, with_depth=True, with_motion=stage == 2, ego_status_known=known)
         losses = compute_losses(outputs, inputs.command, targets, model_cfg)
         optimizer.zero_grad(set_to_none=True)
         losses["total"].backward()

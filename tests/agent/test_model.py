@@ -185,6 +185,27 @@ def test_radar_changes_the_plan():
     assert not torch.allclose(a.motion.plan_reg, b.motion.plan_reg)
 
 
+def test_hidden_ego_status_reaches_no_sample_it_is_hidden_from():
+    cfg = tiny_config(True)
+    torch.manual_seed(0)
+    model = SparcAdModel(cfg).eval()
+    inputs = synthetic_inputs(cfg, batch=2)
+    faster = dataclasses.replace(inputs, ego_status=inputs.ego_status + torch.tensor([5.0, 1.0, 0.5, 0.2]))
+    known = torch.tensor([False, True])
+    with torch.no_grad():
+        shown = model(inputs).motion.plan_reg
+        base = model(inputs, ego_status_known=known).motion
+        changed = model(faster, ego_status_known=known).motion
+        everyone = model(inputs, ego_status_known=torch.tensor([True, True])).motion.plan_reg
+    # Hidden: the plan and its scores cannot see the status; shown: the status moves them, and a mask of
+    # all True is the same as no mask.
+    assert torch.equal(base.plan_reg[0], changed.plan_reg[0]) and torch.equal(
+        base.plan_cls[0], changed.plan_cls[0]
+    )
+    assert not torch.allclose(base.plan_reg[1], changed.plan_reg[1])
+    assert torch.equal(everyone, shown) and torch.equal(base.plan_reg[1], shown[1])
+
+
 def _with_clutter(inputs, count=400):
     """Radar points everywhere too, so every query has points in range whatever the weights do."""
     g = torch.Generator().manual_seed(0)
