@@ -29,7 +29,7 @@ from agent.sparcad.dataset import (
     standing_ticks,
     validation_rank,
 )
-from agent.sparcad.train import TrainConfig, TrainError, train
+from agent.sparcad.train import TrainConfig, TrainError, ego_status_shown, train
 from eval.cli import main
 from eval.collect import collect
 
@@ -119,6 +119,37 @@ def test_resume_reproduces_the_uninterrupted_run(tiny_data, tiny_registered, tmp
     ]
 
 
+def test_ego_status_dropout_hides_the_drawn_sequences_and_resumes_exactly(
+    tiny_data, tiny_registered, tmp_path
+):
+    cfg = _settings(tiny_data, stage1_steps=2, stage2_steps=4, ego_status_dropout=0.5)
+    # Stage 2's sequences are numbers 1 and 2 at a batch of 2: streams 2 to 5, some hidden, some shown.
+    shown = [ego_status_shown(cfg.seed, n, 0.5) for n in range(2, 6)]
+    assert any(shown) and not all(shown)
+    straight, interrupted, recipe = tmp_path / "straight", tmp_path / "interrupted", tmp_path / "recipe"
+    train(cfg, straight)
+    train(cfg, interrupted, stop_at_step=4)
+    train(cfg, interrupted, resume=True)
+    train(dataclasses.replace(cfg, ego_status_dropout=0.0), recipe)
+    a, b = _state(straight)[0], _state(interrupted)[0]
+    assert all(torch.equal(a[name], b[name]) for name in a)
+    dropped, kept = _rows(straight / "losses.jsonl"), _rows(recipe / "losses.jsonl")
+    # The perception stage has no planner to hide anything from; the planning losses see the difference.
+    assert [r["total"] for r in dropped[:2]] == [r["total"] for r in kept[:2]]
+    assert [r["plan_cls"] for r in dropped[2:]] != [r["plan_cls"] for r in kept[2:]]
+
+
+def test_ego_status_is_hidden_from_the_share_asked_for():
+    draws = 20000
+    for p in (0.25, 0.5):
+        hidden = sum(not ego_status_shown(3, n, p) for n in range(draws))
+        assert abs(hidden / draws - p) < 4 * np.sqrt(p * (1 - p) / draws)
+    assert all(ego_status_shown(3, n, 0.0) for n in range(1000))
+    assert [ego_status_shown(3, n, 0.5) for n in range(50)] == [
+        ego_status_shown(3, n, 0.5) for n in range(50)
+    ]
+
+
 def test_runs_refuse_to_overwrite_or_resume_with_other_settings(tiny_data, tiny_registered, tmp_path):
     run = tmp_path / "run"
     train(_settings(tiny_data), run, stop_at_step=2)
@@ -139,6 +170,10 @@ def test_bad_settings_are_one_line_errors(tmp_path, capsys):
         TrainConfig(data="x", seed=-1)
     with pytest.raises(TrainError, match="--braking-weight is 0.5: allowed finite w >= 1"):
         TrainConfig(data="x", braking_weight=0.5)
+    with pytest.raises(TrainError, match="--ego-status-dropout is 1.0: allowed 0 <= p < 1"):
+        TrainConfig(data="x", ego_status_dropout=1.0)
+    with pytest.raises(TrainError, match="cannot go with --no-ego-status"):
+        TrainConfig(data="x", ego_status=False, ego_status_dropout=0.5)
     (tmp_path / "empty").mkdir()
     code = main(["train", "--data", str(tmp_path / "empty"), "--out", str(tmp_path / "run")])
     err = capsys.readouterr().err.strip()
@@ -147,6 +182,10 @@ def test_bad_settings_are_one_line_errors(tmp_path, capsys):
     assert code == 2 and "unknown model config 'huge'" in capsys.readouterr().err
     code = main(["train", "--braking-weight", "0.5", "--data", str(tmp_path), "--out", str(tmp_path / "run")])
     assert code == 2 and "--braking-weight is 0.5: allowed finite w >= 1" in capsys.readouterr().err
+    code = main(
+        ["train", "--ego-status-dropout", "-0.1", "--data", str(tmp_path), "--out", str(tmp_path / "r")]
+    )
+    assert code == 2 and "--ego-status-dropout is -0.1: allowed 0 <= p < 1" in capsys.readouterr().err
 
 
 def test_relative_pose_maps_world_points_between_ego_frames():
