@@ -392,8 +392,8 @@ def build_parser() -> argparse.ArgumentParser:
         "--ego-status-dropout",
         type=float,
         default=0.0,
-        help="share of sequences whose planner is not shown the ego status, so it plans them from the "
-        "scene alone (default 0: every one is shown it)",
+        help="share of training sequences whose planner is not shown the ego status embedding "
+        "(default 0: every one is shown it; validation and closed loop always are)",
     )
     trainer.add_argument("--epoch-steps", type=int, default=300, help="validate every this many steps")
     trainer.add_argument("--validation-sequences", type=int, default=12, help="held-out sequences")

@@ -142,7 +142,7 @@ class MotionPlanningHead(nn.Module):
             status = scene.ego_status * scene.ego_status.new_tensor(EGO_STATUS_SCALE)
             status_embed = self.ego_status_encoder(status)
             if scene.ego_status_known is not None:
-                status_embed = status_embed * scene.ego_status_known[:, None].to(status_embed.dtype)
+                status_embed = status_embed * scene.ego_status_known[:, None].to(status_embed)
             ego_feat = ego_feat + status_embed[:, None]
         ego_anchor = self.ego_anchor[None].expand(b, -1, -1)
         tokens = (maps.flatten(3).transpose(2, 3) + self.camera_embed[None, :, None]).reshape(b, -1, c)

@@ -55,7 +55,8 @@ from agent.sparcad.validation import validate
 logger = logging.getLogger(__name__)
 
 STATE_FORMAT = "sparc-sim/train-state-1"
-# Third entropy word of the ego-status draw; the sequence's own draw (SequenceSampler.ref) uses two.
+# Third entropy word of the ego-status draw. Not 0: SeedSequence pads entropy with zeros, so
+# [seed, number, 0] would repeat the sequence's own draw [seed, number] (SequenceSampler.ref).
 EGO_STATUS_STREAM = 1
 
 
@@ -91,7 +92,7 @@ class TrainConfig:
     standing_weight: float = 0.1
     braking_weight: float = 1.0
     # The share of sequences whose planner is not shown the ego status, so that it must plan them from
-    # the scene; 0 shows it to every one (the recipe).
+    # what it sees; 0 shows it to every one (the recipe), and 1 would be --no-ego-status.
     ego_status_dropout: float = 0.0
     validation_fraction: float = 0.05
     validation_sequences: int = 12
@@ -158,7 +159,7 @@ class TrainConfig:
 
 def ego_status_shown(seed: int, number: int, dropout: float) -> bool:
     """Whether sequence `number` of a run with `seed` shows the planner the ego status. A pure function,
-    so a resumed run hides the same sequences; drawn apart from the sequence's choice (SequenceSampler)."""
+    so a resumed run hides the same sequences; drawn independently of the sequence's choice."""
     return bool(np.random.default_rng([seed, number, EGO_STATUS_STREAM]).random() >= dropout)
 
 

@@ -29,6 +29,7 @@ from agent.sparcad.dataset import (
     standing_ticks,
     validation_rank,
 )
+from agent.sparcad.model import SparcAdModel
 from agent.sparcad.train import TrainConfig, TrainError, ego_status_shown, train
 from eval.cli import main
 from eval.collect import collect
@@ -120,16 +121,28 @@ def test_resume_reproduces_the_uninterrupted_run(tiny_data, tiny_registered, tmp
 
 
 def test_ego_status_dropout_hides_the_drawn_sequences_and_resumes_exactly(
-    tiny_data, tiny_registered, tmp_path
+    tiny_data, tiny_registered, tmp_path, monkeypatch
 ):
     cfg = _settings(tiny_data, stage1_steps=2, stage2_steps=4, ego_status_dropout=0.5)
-    # Stage 2's sequences are numbers 1 and 2 at a batch of 2: streams 2 to 5, some hidden, some shown.
-    shown = [ego_status_shown(cfg.seed, n, 0.5) for n in range(2, 6)]
-    assert any(shown) and not all(shown)
+    masks: list = []
+    forward = SparcAdModel.forward
+
+    def recording_forward(self, inputs, *args, ego_status_known=None, **kwargs):
+        if self.training:
+            masks.append(None if ego_status_known is None else ego_status_known.tolist())
+        return forward(self, inputs, *args, ego_status_known=ego_status_known, **kwargs)
+
+    monkeypatch.setattr(SparcAdModel, "forward", recording_forward)
+    # Sequence k of a batch of 2 holds streams 2k and 2k + 1, the numbers its status draws are made for.
+    expected = [[ego_status_shown(cfg.seed, n, 0.5) for n in (2 * k, 2 * k + 1)] for k in (0, 0, 1, 1, 2, 2)]
+    assert any(map(any, expected[2:])) and not all(map(all, expected[2:]))
     straight, interrupted, recipe = tmp_path / "straight", tmp_path / "interrupted", tmp_path / "recipe"
     train(cfg, straight)
+    assert masks == expected
+    masks.clear()
     train(cfg, interrupted, stop_at_step=4)
     train(cfg, interrupted, resume=True)
+    assert masks == expected
     train(dataclasses.replace(cfg, ego_status_dropout=0.0), recipe)
     a, b = _state(straight)[0], _state(interrupted)[0]
     assert all(torch.equal(a[name], b[name]) for name in a)
@@ -145,8 +158,16 @@ def test_ego_status_is_hidden_from_the_share_asked_for():
         hidden = sum(not ego_status_shown(3, n, p) for n in range(draws))
         assert abs(hidden / draws - p) < 4 * np.sqrt(p * (1 - p) / draws)
     assert all(ego_status_shown(3, n, 0.0) for n in range(1000))
-    assert [ego_status_shown(3, n, 0.5) for n in range(50)] == [
-        ego_status_shown(3, n, 0.5) for n in range(50)
+    # Pinned, so a change to the draw that would hide other sequences from a resumed run is seen.
+    assert [ego_status_shown(0, n, 0.5) for n in range(8)] == [
+        False,
+        True,
+        True,
+        False,
+        True,
+        False,
+        True,
+        False,
     ]
 
 
