@@ -357,10 +357,10 @@ def train(
             if step == cfg.stage1_steps and step > 0:
                 state.optimizer = optimizer = make_optimizer(model, cfg)
             number = step // cfg.sequence_length
-            refs = [sampler.ref(cfg.seed, number * cfg.batch + b) for b in range(cfg.batch)]
+            numbers = range(number * cfg.batch, (number + 1) * cfg.batch)
+            refs = [sampler.ref(cfg.seed, n) for n in numbers]
             streams = [renderer.render(ref, cfg.sequence_length, cfg.frame_interval) for ref in refs]
             if cfg.ego_status_dropout:
-                numbers = range(number * cfg.batch, (number + 1) * cfg.batch)
                 known = torch.tensor([ego_status_shown(cfg.seed, n, cfg.ego_status_dropout) for n in numbers])
             model.reset_memory()
         inputs, targets = batch_frame(streams, frame)
