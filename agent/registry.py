@@ -60,14 +60,20 @@ def make_agent(name: str, checkpoint: str | None = None, threads: int | None = N
             raise AgentError(f"--checkpoint: {exc}") from None
     if ":" in name:
         module_name, _, class_name = name.partition(":")
+        if not module_name or not class_name:
+            raise AgentError(f"--agent {name}: give module:Class, both parts non-empty")
         try:
             module = importlib.import_module(module_name)
-        except ImportError as exc:
+        except Exception as exc:  # a user's module may fail to import in any way
             raise AgentError(f"--agent {name}: cannot import module {module_name!r} ({exc})") from None
         cls = getattr(module, class_name, None)
-        if cls is None:
+        if not callable(cls):
             raise AgentError(f"--agent {name}: module {module_name!r} has no class {class_name!r}")
-        agent = cls(checkpoint=checkpoint) if checkpoint else cls()
+        try:
+            agent = cls(checkpoint=checkpoint) if checkpoint else cls()
+        except TypeError as exc:
+            taking = "with checkpoint=" if checkpoint else "without arguments"
+            raise AgentError(f"--agent {name}: {class_name} cannot be made {taking} ({exc})") from None
         missing = [m for m in ("reset", "act") if not callable(getattr(agent, m, None))]
         if missing:
             raise AgentError(f"--agent {name}: {class_name} lacks {', '.join(missing)} of the Agent protocol")

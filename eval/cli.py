@@ -62,6 +62,8 @@ def _route_filter(suite: SuiteSpec, routes: str | None) -> list:
     if not routes:
         return specs
     wanted = [r.strip() for r in routes.split(",") if r.strip()]
+    if not wanted:
+        raise UsageError(f"--routes {routes!r}: no route id given")
     known = {s.route_id for s in specs}
     unknown = [r for r in wanted if r not in known]
     if unknown:

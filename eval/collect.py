@@ -22,6 +22,7 @@ from agent.data import EpisodeLog, EpisodeRecorder
 from agent.expert import ExpertAgent
 from eval.infractions import RouteMeta, default_save_name
 from eval.monitors import RouteMonitor
+from eval.results import atomic_write_text
 from eval.runner import ObservationBuilder
 from scenarios.library import build
 from scenarios.randomize import TRAIN_SEED_BASE, random_variant
@@ -185,7 +186,7 @@ def collect(
                     "simulation_ticks": outcome["ticks"],
                 }
             )
-    (out / MANIFEST).write_text(json.dumps(manifest, indent=1, sort_keys=True))
+    atomic_write_text(out / MANIFEST, json.dumps(manifest, indent=1, sort_keys=True))
     return manifest
 
 

@@ -11,7 +11,6 @@ camera's latest image is inset in the top-right corner of each frame; without on
 from __future__ import annotations
 
 import io
-import json
 import logging
 import math
 from collections.abc import Mapping, Sequence
@@ -22,8 +21,8 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from PIL import Image, ImageDraw
 
-from eval.report import ReportError, driven_path, infraction_points
-from eval.results import RECORDS_DIR, load_metric_info, record_path
+from eval.report import ReportError, driven_path, infraction_points, read_record
+from eval.results import RECORDS_DIR, atomic_path, atomic_write_bytes, load_metric_info, record_path
 from eval.scoring import is_success
 from sim.types import EGO_LWH
 
@@ -56,7 +55,7 @@ def route_record(run_dir: Path, route_id: str) -> dict[str, Any]:
     for candidate in (route_id, f"RouteScenario_{route_id}", f"RouteScenario_{route_id}_rep0"):
         path = record_path(run_dir, candidate)
         if path.exists():
-            return json.loads(path.read_text(encoding="utf-8"))
+            return read_record(path)
     raise ReportError(f"{run_dir}: no record for route {route_id}")
 
 
@@ -145,19 +144,6 @@ class _Scene:
         return image
 
 
-def render_frames(
-    path: np.ndarray,
-    yaws: np.ndarray,
-    record: Mapping[str, Any],
-    step: int = 2,
-    camera: CameraFrames | None = None,
-) -> list[Image.Image]:
-    """One bird's-eye frame per `step` ticks of the driven `path` (T, 2) with headings `yaws` (T,),
-    with the inset of `camera`'s latest image where given."""
-    scene = _Scene(path, yaws, record, _Camera(camera) if camera is not None else None)
-    return [scene.frame(t) for t in range(0, len(path), step)]
-
-
 def _recorded_camera(record_dir: Path, route_id: str) -> CameraFrames | None:
     """The front camera of the route's recording in `record_dir`; None, with a logged note, where
     there is no recording or it holds no camera images."""
@@ -197,15 +183,16 @@ def _write_mp4(out: Path, frames: Sequence[Image.Image], fps: float) -> None:
         import imageio_ffmpeg
     except ImportError as error:
         raise ReportError(f"--out {out}: writing .mp4 needs imageio-ffmpeg (the viz extra)") from error
-    writer = imageio_ffmpeg.write_frames(
-        str(out), SIZE, fps=fps, codec="libx264", pix_fmt_out="yuv420p", macro_block_size=2, quality=7
-    )
-    writer.send(None)
-    try:
-        for frame in frames:
-            writer.send(np.ascontiguousarray(np.asarray(frame.convert("RGB"), dtype=np.uint8)))
-    finally:
-        writer.close()
+    with atomic_path(out) as tmp:
+        writer = imageio_ffmpeg.write_frames(
+            str(tmp), SIZE, fps=fps, codec="libx264", pix_fmt_out="yuv420p", macro_block_size=2, quality=7
+        )
+        writer.send(None)
+        try:
+            for frame in frames:
+                writer.send(np.ascontiguousarray(np.asarray(frame.convert("RGB"), dtype=np.uint8)))
+        finally:
+            writer.close()
 
 
 def write_replay(
@@ -220,18 +207,20 @@ def write_replay(
     run_dir = Path(run_dir)
     scene = _scene(run_dir, route_record(run_dir, route_id), record_dir)
     frames = [scene.frame(t) for t in range(0, len(scene.path), step)]
-    out.parent.mkdir(parents=True, exist_ok=True)
     if out.suffix.lower() == ".mp4":
         _write_mp4(out, frames, 1.0 / (step * DT))
     else:
+        buffer = io.BytesIO()
         frames[0].save(
-            out,
+            buffer,
+            format="GIF",
             save_all=True,
             append_images=frames[1:],
             duration=round(1000 * step * DT),
             loop=0,
             optimize=False,
         )
+        atomic_write_bytes(out, buffer.getvalue())
     return Replay(out, len(frames), scene.camera is not None)
 
 
@@ -244,9 +233,7 @@ def write_failed_finals(run_dir: Path, record_dir: Path | None = None) -> list[P
     files = sorted((run_dir / RECORDS_DIR).glob("*.json"))
     if not files:
         raise ReportError(f"{run_dir}: no records in {run_dir / RECORDS_DIR}")
-    records = sorted(
-        (json.loads(f.read_text(encoding="utf-8")) for f in files), key=lambda r: r.get("index", 0)
-    )
+    records = sorted((read_record(f) for f in files), key=lambda r: r["index"])
     written = []
     for record in records:
         if is_success(record):
@@ -257,7 +244,8 @@ def write_failed_finals(run_dir: Path, record_dir: Path | None = None) -> list[P
             logger.warning("no final frame: %s", error)
             continue
         out = run_dir / REPLAYS_DIR / f"{record['route_id']}_final.png"
-        out.parent.mkdir(parents=True, exist_ok=True)
-        scene.frame(len(scene.path) - 1).save(out)
+        buffer = io.BytesIO()
+        scene.frame(len(scene.path) - 1).save(buffer, format="PNG")
+        atomic_write_bytes(out, buffer.getvalue())
         written.append(out)
     return written

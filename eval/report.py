@@ -27,7 +27,7 @@ import numpy as np  # noqa: E402
 
 from eval.infractions import INFRACTION_KEYS, RouteMeta  # noqa: E402
 from eval.paired import TooFewRoutes, paired_difference  # noqa: E402
-from eval.results import RECORDS_DIR, load_metric_info  # noqa: E402
+from eval.results import RECORDS_DIR, atomic_write_text, load_metric_info, validate_record  # noqa: E402
 from eval.scoring import SuiteSummary, summarize  # noqa: E402
 
 logger = logging.getLogger(__name__)
@@ -63,6 +63,23 @@ def _meta(record: Mapping[str, Any]) -> RouteMeta:
     )
 
 
+def read_record(path: Path) -> dict[str, Any]:
+    """A finished route record from its file; ReportError naming the file and what is wrong otherwise."""
+    try:
+        record = json.loads(Path(path).read_text(encoding="utf-8"))
+    except (OSError, ValueError) as error:
+        raise ReportError(f"{path}: not a readable route record ({error})") from None
+    try:
+        if not isinstance(record, dict):
+            raise ValueError("not a JSON object")
+        validate_record(record, _meta(record))
+    except KeyError as error:
+        raise ReportError(f"{path}: not a route record (no field {error})") from None
+    except (ValueError, TypeError) as error:
+        raise ReportError(f"{path}: not a finished route record ({error})") from None
+    return record
+
+
 def load_run(path: Path, route_ids: Collection[str] | None = None) -> Run:
     """The records and ego logs of a run directory (only those of `route_ids` when given); the summary
     covers the routes with records."""
@@ -70,9 +87,7 @@ def load_run(path: Path, route_ids: Collection[str] | None = None) -> Run:
     files = sorted((path / RECORDS_DIR).glob("*.json"))
     if not files:
         raise ReportError(f"{path}: no records in {path / RECORDS_DIR}")
-    records = tuple(
-        sorted((json.loads(f.read_text(encoding="utf-8")) for f in files), key=lambda r: r["index"])
-    )
+    records = tuple(sorted((read_record(f) for f in files), key=lambda r: r["index"]))
     if route_ids is not None:
         records = tuple(r for r in records if r["route_id"] in route_ids)
     metas = [_meta(r) for r in records]
@@ -281,6 +296,5 @@ def write_report(run_dirs: Sequence[Path], out: Path) -> Path:
     """Load each run directory and write the report to `out`."""
     runs = [load_run(Path(d)) for d in run_dirs]
     out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(render_report(runs), encoding="utf-8")
+    atomic_write_text(out, render_report(runs))
     return out

@@ -21,7 +21,8 @@ import logging
 import math
 import os
 import tempfile
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from types import MappingProxyType
@@ -85,8 +86,9 @@ class RunDirError(ValueError):
 
 
 def claim_run_dir(run_dir: Path, plan_file: str, plan: Mapping[str, Any]) -> None:
-    """Write `plan` (what decides the run's records: agent, checkpoint, routes, seed) to run_dir/plan_file,
-    or check that the plan already there is this one, so resuming never mixes the records of two runs."""
+    """Write `plan` (what decides the run's records, such as the agent, its checkpoint and the seed) to
+    run_dir/plan_file, or check that the plan already there is this one, so resuming never mixes the
+    records of two runs."""
     path = Path(run_dir) / plan_file
     if path.exists():
         try:
@@ -95,6 +97,8 @@ def claim_run_dir(run_dir: Path, plan_file: str, plan: Mapping[str, Any]) -> Non
             raise RunDirError(
                 f"--out {run_dir}: {plan_file} is unreadable ({error}); use a new directory"
             ) from None
+        if not isinstance(existing, dict):
+            raise RunDirError(f"--out {run_dir}: {plan_file} is not a JSON object; use a new directory")
         differ = sorted(k for k in set(existing) | set(plan) if existing.get(k) != plan.get(k))
         if differ:
             raise RunDirError(
@@ -105,21 +109,34 @@ def claim_run_dir(run_dir: Path, plan_file: str, plan: Mapping[str, Any]) -> Non
     atomic_write_json(path, dict(plan))
 
 
-def _atomic_write(path: Path, write: Callable[[TextIO], object]) -> None:
+def atomic_write_bytes(path: Path, data: bytes) -> None:
+    """`atomic_write_text` for bytes."""
+    with atomic_path(path) as tmp:
+        tmp.write_bytes(data)
+
+
+@contextmanager
+def atomic_path(path: Path) -> Iterator[Path]:
+    """A temporary file beside `path`, with its suffix (for writers that choose a format by it), that
+    the block writes and that replaces `path` only when the block succeeds; nothing is left on failure."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    handle = tempfile.NamedTemporaryFile(
-        "w", encoding="utf-8", dir=path.parent, prefix=f".{path.name}.", suffix=".tmp", delete=False
-    )
+    fd, name = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=f".tmp{path.suffix}")
+    os.close(fd)
+    tmp = Path(name)
     try:
-        with handle:
-            write(handle)
-            handle.flush()
+        yield tmp
+        with tmp.open("rb") as handle:
             os.fsync(handle.fileno())
-        os.replace(handle.name, path)
+        os.replace(tmp, path)
     except BaseException:
-        Path(handle.name).unlink(missing_ok=True)
+        tmp.unlink(missing_ok=True)
         raise
+
+
+def _atomic_write(path: Path, write: Callable[[TextIO], object]) -> None:
+    with atomic_path(path) as tmp, tmp.open("w", encoding="utf-8") as handle:
+        write(handle)
 
 
 # --------------------------------------------------------------------------------------------

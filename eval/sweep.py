@@ -21,8 +21,6 @@ import functools
 import io
 import logging
 import math
-import os
-import tempfile
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -33,7 +31,7 @@ import numpy as np
 from agent.registry import checkpoint_sha256, make_agent
 from eval.executors import Executor
 from eval.infractions import Infraction
-from eval.results import SUMMARY_FILE, atomic_write_text, claim_run_dir, format_summary
+from eval.results import SUMMARY_FILE, atomic_write_bytes, atomic_write_text, claim_run_dir, format_summary
 from eval.runner import RouteJob, RouteOutcome, run_suite
 from eval.scoring import NOT_RUN, SuiteSummary, is_success
 from scenarios.sweep import Axis, SweepSpec, weather_label
@@ -263,20 +261,6 @@ def sweep_rows(
     return rows
 
 
-def _atomic_write_bytes(path: Path, data: bytes) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as handle:
-            handle.write(data)
-            handle.flush()
-            os.fsync(handle.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
 def resolve_table_format(table_format: str | None) -> str:
     """parquet when pyarrow is installed (or asked for), else csv."""
     if table_format not in (None, *TABLE_FORMATS):
@@ -301,7 +285,7 @@ def write_table(rows: Sequence[Mapping[str, Any]], run_dir: Path, table_format: 
         table = pa.table({name: [row[name] for row in rows] for name in columns})
         buffer = io.BytesIO()
         pq.write_table(table, buffer)
-        _atomic_write_bytes(path, buffer.getvalue())
+        atomic_write_bytes(path, buffer.getvalue())
     else:
         text = io.StringIO()
         writer = csv.DictWriter(text, fieldnames=columns, lineterminator="\n")
@@ -347,7 +331,7 @@ def write_heatmap(pair: PairStats, path: Path, title: str) -> Path:
     figure.suptitle(title)
     buffer = io.BytesIO()
     figure.savefig(buffer, format="png", dpi=100)
-    _atomic_write_bytes(path, buffer.getvalue())
+    atomic_write_bytes(path, buffer.getvalue())
     return path
 
 

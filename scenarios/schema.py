@@ -181,6 +181,14 @@ def _read_toml(path: Path) -> dict:
             return tomllib.load(f)
     except FileNotFoundError:
         raise ScenarioFileError(f"{path}: no such file") from None
+    except IsADirectoryError:
+        raise ScenarioFileError(f"{path}: is a directory; give a scenario .toml file") from None
+    except OSError as exc:
+        raise ScenarioFileError(f"{path}: cannot be read ({exc.strerror})") from None
+    except UnicodeDecodeError as exc:
+        raise ScenarioFileError(
+            f"{path}: not valid TOML: not UTF-8 text ({exc.reason} at byte {exc.start})"
+        ) from None
     except tomllib.TOMLDecodeError as exc:
         raise ScenarioFileError(f"{path}: not valid TOML: {exc}") from None
 

@@ -112,11 +112,6 @@ class RadarSpec(_Model):
     yaw_deg: Annotated[float, Field(ge=-360.0, le=360.0)] = 0.0
     beams: tuple[BeamSpec, ...] = Field(min_length=1, max_length=4)
 
-    def sensor2ego(self) -> np.ndarray:
-        """(3, 3) planar transform (x, y, 1) from the sensor frame (x forward, y left) to the ego frame."""
-        c, s = np.cos(np.radians(self.yaw_deg)), np.sin(np.radians(self.yaw_deg))
-        return np.array([[c, -s, self.x], [s, c, self.y], [0.0, 0.0, 1.0]])
-
 
 class RadarModelSpec(_Model):
     """Detection model settings shared by all radars.

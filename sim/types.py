@@ -217,12 +217,6 @@ class Weather:
     secondary: WeatherKind | None = None
     secondary_intensity: float = 0.0
 
-    @property
-    def is_adverse(self) -> bool:
-        return self.kind in (WeatherKind.RAIN, WeatherKind.FOG, WeatherKind.NIGHT) or (
-            self.secondary in (WeatherKind.RAIN, WeatherKind.FOG, WeatherKind.NIGHT)
-        )
-
 
 @dataclass(frozen=True)
 class ScenarioEvent:

@@ -15,7 +15,6 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
-import os
 import struct
 import time
 from dataclasses import dataclass
@@ -28,6 +27,7 @@ from safetensors.torch import save as save_bytes
 
 from agent.sparcad.config import ConfigError, ModelConfig
 from agent.sparcad.model import DET_ANCHORS, MAP_ANCHORS, MOTION_ANCHORS, PLAN_ANCHORS, SparcAdModel
+from eval.results import atomic_write_bytes
 
 FORMAT = "sparc-sim/sparcad"
 FORMAT_VERSION = 1
@@ -99,9 +99,7 @@ def save_checkpoint(
     draft = save_bytes(tensors, metadata=metadata)
     metadata["sha256"] = hashlib.sha256(draft[_data_offset(draft) :]).hexdigest()
     blob = save_bytes(tensors, metadata=metadata)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    tmp.write_bytes(blob)
-    os.replace(tmp, path)
+    atomic_write_bytes(path, blob)
 
 
 def _read(path: Path) -> tuple[bytes, dict[str, Any]]:
@@ -110,7 +108,10 @@ def _read(path: Path) -> tuple[bytes, dict[str, Any]]:
         raise CheckpointError(path, "file", "is a directory; give the .safetensors file in it")
     if not path.is_file():
         raise CheckpointError(path, "file", "not found")
-    blob = path.read_bytes()
+    try:
+        blob = path.read_bytes()
+    except OSError as exc:
+        raise CheckpointError(path, "file", f"cannot be read ({exc.strerror})") from None
     if len(blob) < 8:
         raise CheckpointError(
             path, "file", f"truncated: {len(blob)} bytes, not even the 8-byte header length"

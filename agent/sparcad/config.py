@@ -12,7 +12,6 @@ from dataclasses import dataclass, field
 from typing import Any
 
 DET_OPS = ("radar", "temporal", "self", "deformable", "ffn", "norm", "refine")
-MAP_OPS = DET_OPS
 MOTION_OPS = ("temporal", "agent_agent", "agent_map", "ego_cross", "ego_radar", "ffn", "norm")
 # SparseDrive's motion-planning layer (temp_gnn, gnn, norm, cross_gnn, norm, ffn, norm) plus the ego's
 # cross-attention to the image features.

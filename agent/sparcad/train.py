@@ -22,10 +22,8 @@ import dataclasses
 import json
 import logging
 import math
-import os
 import shlex
 import sys
-import tempfile
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -51,6 +49,7 @@ from agent.sparcad.dataset import (
 from agent.sparcad.losses import compute_losses
 from agent.sparcad.model import SparcAdModel
 from agent.sparcad.validation import validate
+from eval.results import atomic_path, atomic_write_text
 
 logger = logging.getLogger(__name__)
 
@@ -126,6 +125,8 @@ class TrainConfig:
             raise TrainError(f"--ego-status-dropout is {self.ego_status_dropout}: allowed 0 <= p < 1")
         if self.ego_status_dropout and not self.ego_status:
             raise TrainError("--ego-status-dropout needs the ego status: it cannot go with --no-ego-status")
+        if not (math.isfinite(self.lr) and self.lr > 0.0):
+            raise TrainError(f"--lr is {self.lr}: allowed finite lr > 0")
         if not 0.0 <= self.validation_fraction < 1.0:
             raise TrainError(f"--validation-fraction is {self.validation_fraction}: allowed 0 <= f < 1")
 
@@ -182,14 +183,8 @@ class RunState:
 
 
 def _atomic_save(tensors: dict[str, torch.Tensor], metadata: dict[str, str], path: Path) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    os.close(fd)
-    try:
-        save_file(tensors, tmp, metadata=metadata)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    with atomic_path(path) as tmp:
+        save_file(tensors, str(tmp), metadata=metadata)
 
 
 def save_state(state: RunState, cfg: TrainConfig, path: Path) -> None:
@@ -258,11 +253,19 @@ def _append_jsonl(path: Path, row: dict[str, Any]) -> None:
 
 
 def _truncate_jsonl(path: Path, step: int) -> None:
-    """Drop rows written after the resumed step (the run repeats those steps)."""
+    """Drop rows written after the resumed step (the run repeats those steps), and a last row cut short
+    by the kill that interrupted the run."""
     if not path.exists():
         return
-    rows = [line for line in path.read_text().splitlines() if line and json.loads(line)["step"] <= step]
-    path.write_text("".join(row + "\n" for row in rows))
+    rows = []
+    for line in path.read_text().splitlines():
+        try:
+            row = json.loads(line)
+        except ValueError:
+            continue
+        if row["step"] <= step:
+            rows.append(line)
+    atomic_write_text(path, "".join(row + "\n" for row in rows))
 
 
 def _anchors(run: Path, train_files: list[Path], model_cfg: ModelConfig, cfg: TrainConfig):

@@ -214,9 +214,10 @@ class IndexedRoad(Road):
 
     def __init__(self, network: RoadNetwork, np_random: np.random.RandomState) -> None:
         super().__init__(network=network, vehicles=[], road_objects=[], np_random=np_random)
-        self._lane_cache: dict[LaneIndex, tuple[list[float], list[Vehicle], dict[int, float]]] = {}
+        self._lane_cache: dict[LaneIndex, tuple[list[float], list[Vehicle], np.ndarray]] = {}
         self._positions = np.zeros((0, 2))
         self._entities: list[Vehicle] = []
+        self._rows: dict[int, int] = {}
         self._lanes = {}
         for _from, tos in network.graph.items():
             for _to, lanes in tos.items():
@@ -262,9 +263,12 @@ class IndexedRoad(Road):
         self._positions = (
             np.array([v.position for v in self._entities]) if self._entities else np.zeros((0, 2))
         )
+        self._rows = {id(v): i for i, v in enumerate(self._entities)}
         self._lane_cache = {}
 
-    def _lane_entries(self, lane_index: LaneIndex) -> tuple[list[float], list[Vehicle], dict[int, float]]:
+    def _lane_entries(self, lane_index: LaneIndex) -> tuple[list[float], list[Vehicle], np.ndarray]:
+        """The lane's entities sorted by station, their stations, and every entity's station on the
+        lane (by its row in the snapshot)."""
         cached = self._lane_cache.get(lane_index)
         if cached is not None:
             return cached
@@ -279,8 +283,7 @@ class IndexedRoad(Road):
         order = idx[np.argsort(s[idx], kind="stable")]
         stations = [float(s[i]) for i in order]
         entities = [self._entities[i] for i in order]
-        own = {id(self._entities[i]): float(s[i]) for i in range(len(self._entities))}
-        entry = (stations, entities, own)
+        entry = (stations, entities, s)
         self._lane_cache[lane_index] = entry
         return entry
 
@@ -290,10 +293,12 @@ class IndexedRoad(Road):
         lane_index = lane_index or vehicle.lane_index
         if not lane_index or lane_index not in self._lanes:
             return None, None
-        stations, entities, own = self._lane_entries(lane_index)
-        s = own.get(id(vehicle))
-        if s is None:
+        stations, entities, every_station = self._lane_entries(lane_index)
+        row = self._rows.get(id(vehicle))
+        if row is None:
             s = self._lanes[lane_index].local_coordinates(vehicle.position)[0]
+        else:
+            s = float(every_station[row])
         pos = bisect.bisect_left(stations, s)
         front = rear = None
         j = pos

@@ -108,6 +108,8 @@ def test_resume_reproduces_the_uninterrupted_run(tiny_data, tiny_registered, tmp
     train(cfg, interrupted, stop_at_step=2)
     assert _state(interrupted)[1]["step"] == "2"
     train(cfg, interrupted, resume=True, stop_at_step=6)  # across the stage boundary (fresh optimiser)
+    with (interrupted / "losses.jsonl").open("a") as f:
+        f.write('{"step": 7, "total')  # a row cut short by the kill
     train(cfg, interrupted, resume=True)
     a, meta_a = _state(straight)
     b, meta_b = _state(interrupted)
@@ -187,6 +189,10 @@ def test_bad_settings_are_one_line_errors(tmp_path, capsys):
         TrainConfig(data="x", stage1_steps=3, sequence_length=2)
     with pytest.raises(TrainError, match="--validation-fraction"):
         TrainConfig(data="x", validation_fraction=1.0)
+    with pytest.raises(TrainError, match="--lr is -0.001: allowed finite lr > 0"):
+        TrainConfig(data="x", lr=-1e-3)
+    with pytest.raises(TrainError, match="--lr is nan: allowed finite lr > 0"):
+        TrainConfig(data="x", lr=float("nan"))
     with pytest.raises(TrainError, match="--seed is -1: must be at least 0"):
         TrainConfig(data="x", seed=-1)
     with pytest.raises(TrainError, match="--braking-weight is 0.5: allowed finite w >= 1"):

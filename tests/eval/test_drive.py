@@ -66,6 +66,10 @@ def test_a_run_directory_resumes_only_the_same_agent_and_seed(expert_smoke, tmp_
     assert main(["drive", "--agent", "stop", *SMOKE, *routes, "--seed", "11"]) == 2
     assert "differs in seed" in capsys.readouterr().err
     assert record.read_bytes() == written
+    (tmp_path / "drive.json").write_text("[1, 2]")
+    assert main(["drive", "--agent", "stop", *SMOKE, *routes]) == 2
+    assert "drive.json is not a JSON object" in capsys.readouterr().err
+    assert record.read_bytes() == written
 
 
 def test_stop_agent_scores_near_zero_and_fail_under_exits_3(tmp_path, capsys):
@@ -83,6 +87,9 @@ def test_stop_agent_scores_near_zero_and_fail_under_exits_3(tmp_path, capsys):
         (["--agent", "expert", "--suite", "nowhere"], "no such suite"),
         (["--agent", "expert", *SMOKE, "--routes", "r9"], "unknown route id r9"),
         (["--agent", "os:NoSuchClass", *SMOKE], "has no class"),
+        (["--agent", ":Agent", *SMOKE], "give module:Class, both parts non-empty"),
+        (["--agent", "builtins:len", *SMOKE], "len cannot be made without arguments"),
+        (["--agent", "expert", *SMOKE, "--routes", ","], "--routes ',': no route id given"),
         (["--agent", "stop", *SMOKE, "--seed", "-1"], "--seed is -1: must be at least 0"),
     ],
 )

@@ -33,6 +33,7 @@ def fake_run(run_dir: Path, collide: bool) -> None:
         record = record_skeleton(meta)
         if collide and index == 0:
             record["infractions"]["collisions_vehicle"] = [collision_message("vehicle.x", 7, 20.0, -1.0, 0.0)]
+            record["num_infractions"] = 1
         record["scores"] = route_scores(100.0, record["infractions"], 0.0)
         record["status"] = "Completed"
         log = {
@@ -112,3 +113,18 @@ def test_replay_writes_one_frame_per_step(tmp_path):
     with Image.open(out) as gif:
         assert gif.n_frames == 16
     assert main(["replay", str(tmp_path / "run"), "nope", "--out", str(out)]) == 2
+
+
+@pytest.mark.parametrize("text", ['{"index": 0, "route', '{"index": 0}', "[1, 2]"])
+def test_a_corrupt_record_is_a_one_line_error_and_writes_nothing(tmp_path, capsys, text):
+    fake_run(tmp_path / "run", collide=False)
+    bad = tmp_path / "run" / "records" / "zz.json"
+    bad.write_text(text)
+    for command in (["report", str(tmp_path / "run")], ["replay", str(tmp_path / "run"), "a"]):
+        out = tmp_path / ("r.html" if command[0] == "report" else "a.gif")
+        if command[0] == "replay":
+            (tmp_path / "run" / "records" / "RouteScenario_a_rep0.json").write_text(text)
+        assert main([*command, "--out", str(out)]) == 2
+        err = capsys.readouterr().err.strip()
+        assert "records/" in err and "route record" in err and "\n" not in err
+        assert not out.exists()

@@ -72,6 +72,13 @@ def test_malformed_toml_and_missing_file(tmp_path):
     assert "no such file" in error_of(tmp_path / "absent.toml")
 
 
+def test_a_directory_or_binary_file_is_a_one_line_error(tmp_path):
+    assert "is a directory" in error_of(tmp_path)
+    binary = tmp_path / "s.toml"
+    binary.write_bytes(b'route_id = "\xff\xfe"\n')
+    assert "not UTF-8" in error_of(binary)
+
+
 def test_duplicate_route_ids(tmp_path):
     route = '[[routes]]\nroute_id = "a"\ntype = "{}"\n'
     text = route.format("StaticCutIn") + route.format("HardBreakRoute")
