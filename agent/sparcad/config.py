@@ -36,6 +36,21 @@ def _layers(count: int, radar_first: bool = True) -> tuple[tuple[str, ...], ...]
     return (first,) + (rest,) * (count - 1)
 
 
+@dataclass(frozen=True)
+class LossWeights:
+    """SparseDrive's weight of each training loss."""
+
+    det_cls: float = 2.0
+    det_box: float = 0.25
+    map_cls: float = 1.0
+    map_pts: float = 0.2
+    motion_cls: float = 0.2
+    motion_reg: float = 0.2
+    plan_cls: float = 0.5
+    plan_reg: float = 1.0
+    depth: float = 0.2
+
+
 # Fields added after checkpoint format 1 was fixed, with the value that gives the model as it was before they
 # existed; a checkpoint header without them is read with these.
 ADDED_SINCE_VERSION_1: dict[str, Any] = {"lead_head": False}
@@ -109,20 +124,7 @@ class ModelConfig:
     # gap to the nearest actor ahead in the ego's lane and that actor's speed (planning supervision that
     # asks the ego query for what radar measures directly; docs/model.md).
     lead_head: bool = False
-    # loss weights (SparseDrive's)
-    loss_weights: dict[str, float] = field(
-        default_factory=lambda: {
-            "det_cls": 2.0,
-            "det_box": 0.25,
-            "map_cls": 1.0,
-            "map_pts": 0.2,
-            "motion_cls": 0.2,
-            "motion_reg": 0.2,
-            "plan_cls": 0.5,
-            "plan_reg": 1.0,
-            "depth": 0.2,
-        }
-    )
+    loss_weights: LossWeights = field(default_factory=LossWeights)
 
     def __post_init__(self) -> None:
         self._validate()
@@ -174,9 +176,6 @@ class ModelConfig:
                     self._fail(name, f"each layer uses operations from {DET_OPS} and ends with 'refine'")
         if not self.motion_ops or any(op not in MOTION_OPS for op in self.motion_ops):
             self._fail("motion_ops", f"allowed operations: {MOTION_OPS}")
-        expected = set(ModelConfig.__dataclass_fields__["loss_weights"].default_factory())
-        if set(self.loss_weights) != expected:
-            self._fail("loss_weights", f"needs exactly the keys {sorted(expected)}")
 
     @property
     def decoder_layers(self) -> int:
@@ -231,9 +230,12 @@ def _coerce(name: str, value: Any, expected: Any) -> Any:
         value = float(value) if ok else value
     elif isinstance(expected, str):
         ok = isinstance(value, str)
-    elif isinstance(expected, dict):
-        ok = isinstance(value, dict) and all(isinstance(v, (int, float)) for v in value.values())
-        value = {k: float(v) for k, v in value.items()} if ok else value
+    elif isinstance(expected, LossWeights):
+        keys = [f.name for f in dataclasses.fields(LossWeights)]
+        if not (isinstance(value, dict) and sorted(value) == sorted(keys)):
+            raise ConfigError(f"config field '{name}' is {value!r}: needs exactly the keys {sorted(keys)}")
+        ok = all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in value.values())
+        value = LossWeights(**{k: float(v) for k, v in value.items()}) if ok else value
     else:
         ok = isinstance(value, (list, tuple))
         if ok:

@@ -103,9 +103,9 @@ def match_boxes(
     """Hungarian assignment of queries (N,) to ground-truth boxes (G,): (query rows, gt cols)."""
     w = boxes.new_tensor(BOX_WEIGHTS)
     with torch.no_grad():
-        cost = cfg.loss_weights["det_cls"] * focal_cost(logits, labels) + cfg.loss_weights[
-            "det_box"
-        ] * torch.cdist(boxes * w, gt * w, p=1)
+        cost = cfg.loss_weights.det_cls * focal_cost(logits, labels) + cfg.loss_weights.det_box * torch.cdist(
+            boxes * w, gt * w, p=1
+        )
     return _assign(cost)
 
 
@@ -139,7 +139,7 @@ def detection_loss(
             final.append((rows, cols))
             target = _one_hot(layer_logits.shape[1], cfg.num_classes, rows, labels[cols], layer_logits)
             cls_loss = cls_loss + _focal(layer_logits[b], target) / norm
-    return cfg.loss_weights["det_cls"] * cls_loss, cfg.loss_weights["det_box"] * box_loss, final
+    return cfg.loss_weights.det_cls * cls_loss, cfg.loss_weights.det_box * box_loss, final
 
 
 def map_loss(
@@ -157,8 +157,8 @@ def map_loss(
             if len(gt):
                 with torch.no_grad():
                     pts_cost, _ = _map_point_cost(points[b], gt)
-                    cost = cfg.loss_weights["map_cls"] * focal_cost(layer_logits[b], labels)
-                    cost = cost + cfg.loss_weights["map_pts"] * pts_cost
+                    cost = cfg.loss_weights.map_cls * focal_cost(layer_logits[b], labels)
+                    cost = cost + cfg.loss_weights.map_pts * pts_cost
                 rows, cols = _assign(cost)
                 matched = points[b, rows]
                 forward = (matched - gt[cols]).abs().sum(-1).mean(-1)
@@ -166,7 +166,7 @@ def map_loss(
                 pts_loss = pts_loss + torch.minimum(forward, backward).sum() / norm
             target = _one_hot(n, cfg.num_map_classes, rows, labels[cols], layer_logits)
             cls_loss = cls_loss + _focal(layer_logits[b], target) / norm
-    return cfg.loss_weights["map_cls"] * cls_loss, cfg.loss_weights["map_pts"] * pts_loss
+    return cfg.loss_weights.map_cls * cls_loss, cfg.loss_weights.map_pts * pts_loss
 
 
 def _winner_take_all(
@@ -206,7 +206,7 @@ def motion_loss(
             norm = max(len(targets.boxes[b]), 1)
             cls_loss = cls_loss + cls / norm
             reg_loss = reg_loss + reg / norm
-    return cfg.loss_weights["motion_cls"] * cls_loss, cfg.loss_weights["motion_reg"] * reg_loss
+    return cfg.loss_weights.motion_cls * cls_loss, cfg.loss_weights.motion_reg * reg_loss
 
 
 def planning_loss(
@@ -219,12 +219,10 @@ def planning_loss(
         targets.ego_future,
         targets.ego_future_mask,
     )
-    return cfg.loss_weights["plan_cls"] * cls / len(command), cfg.loss_weights["plan_reg"] * reg / len(
-        command
-    )
+    return cfg.loss_weights.plan_cls * cls / len(command), cfg.loss_weights.plan_reg * reg / len(command)
 
 
-# Not in ModelConfig.loss_weights, whose keys every checkpoint header written before the lead head fixes.
+# Not in ModelConfig.loss_weights, whose fields every checkpoint header written before the lead head fixes.
 LEAD_WEIGHT = 0.5
 
 
@@ -247,7 +245,7 @@ def depth_loss(depth: list[torch.Tensor], gt: torch.Tensor, cfg: ModelConfig) ->
         valid = torch.isfinite(pooled) & (pooled < cfg.max_depth)
         if valid.any():
             loss = loss + (pred[valid] - pooled[valid]).abs().mean()
-    return cfg.loss_weights["depth"] * loss
+    return cfg.loss_weights.depth * loss
 
 
 def compute_losses(

@@ -72,6 +72,18 @@ def test_from_dict_rejects_unknown_and_wrongly_typed_fields():
         ModelConfig.from_dict({**data, "colour": "red"})
     with pytest.raises(ConfigError, match="'radar'"):
         ModelConfig.from_dict({**data, "radar": "yes"})
+    weights = dict(data["loss_weights"])
+    del weights["depth"]
+    with pytest.raises(ConfigError, match="'loss_weights' .* needs exactly the keys"):
+        ModelConfig.from_dict({**data, "loss_weights": weights})
+    with pytest.raises(ConfigError, match="'loss_weights' .* expected LossWeights"):
+        ModelConfig.from_dict({**data, "loss_weights": {**data["loss_weights"], "depth": "0.2"}})
+    assert (
+        ModelConfig.from_dict(
+            {**data, "loss_weights": {**data["loss_weights"], "depth": 1}}
+        ).loss_weights.depth
+        == 1.0
+    )
 
 
 def test_map_classes_follow_the_sensor_labels():
