@@ -141,7 +141,9 @@ class RouteMeta:
     index: position in the suite; route_id: `RouteScenario_<id>_rep<n>`; scenario_name: the scenario
     instance (`ParkingExit_1`); scenario_type: its Bench2Drive type (`ParkingExit`), which decides the
     abilities; junction_completion: for Traffic_Signs routes, the route fraction up to 8 waypoints past
-    the first junction waypoint (`eval.monitors.junction_completion`), None where the route has none.
+    the first junction waypoint (`eval.monitors.junction_completion`), None where the route has none;
+    spec_sha256: the digest of the route's scenario spec (`eval.runner.spec_sha256`), written into the
+    record's meta so that a resumed run drives a route again whose spec has changed; None outside runs.
     """
 
     index: int
@@ -152,6 +154,7 @@ class RouteMeta:
     weather_id: str
     save_name: str
     junction_completion: float | None = None
+    spec_sha256: str | None = None
 
 
 def default_save_name(route_id: str, town_name: str, scenario_name: str, weather_id: str) -> str:

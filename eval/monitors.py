@@ -952,6 +952,8 @@ class RouteMonitor:
             "duration_game": round(game_ticks * DT, ROUND_DIGITS),
             "duration_system": round(duration_system, ROUND_DIGITS),
         }
+        if self.meta.spec_sha256 is not None:
+            record["meta"]["spec_sha256"] = self.meta.spec_sha256
         logger.info(
             "route %s: %s, DS %.2f", self.route.route_id, record["status"], record["scores"]["score_composed"]
         )

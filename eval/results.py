@@ -209,6 +209,10 @@ def validate_record(record: Any, meta: RouteMeta) -> None:
             or not all(_is_number(values[key]) for key in wanted)
         ):
             raise ValueError(f"{group} must hold the numbers {sorted(wanted)}")
+    # Records written before the digest existed have none and are taken as they are.
+    driven = record["meta"].get("spec_sha256")
+    if meta.spec_sha256 is not None and driven is not None and driven != meta.spec_sha256:
+        raise ValueError("the route's scenario spec has changed since this record was driven")
 
 
 @dataclass(frozen=True)

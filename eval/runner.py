@@ -8,6 +8,8 @@ atomically the moment it arrives, so an interrupted run resumes where it stopped
 
 from __future__ import annotations
 
+import hashlib
+import json
 import logging
 import time
 import traceback
@@ -74,6 +76,11 @@ def seeded_spec(job: RouteJob) -> ScenarioSpec:
     return job.spec.model_copy(update={"seed": scene_seed % (2**31)})
 
 
+def spec_sha256(spec: ScenarioSpec) -> str:
+    """The sha256 of the spec's JSON form with sorted keys (Python's json, the same on any machine)."""
+    return hashlib.sha256(json.dumps(spec.model_dump(mode="json"), sort_keys=True).encode()).hexdigest()
+
+
 def route_meta(job: RouteJob, scene: Scene | None = None) -> RouteMeta:
     spec = job.spec
     route_id = job.meta_route_id
@@ -89,6 +96,7 @@ def route_meta(job: RouteJob, scene: Scene | None = None) -> RouteMeta:
         weather_id=spec.weather_id,
         save_name=default_save_name(route_id, spec.town, spec.scenario_name, spec.weather_id),
         junction_completion=junction,
+        spec_sha256=spec_sha256(spec),
     )
 
 

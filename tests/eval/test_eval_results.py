@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 
@@ -9,6 +10,7 @@ import pytest
 from eval_helpers import drive, ego_centred, make_meta, straight_map, straight_route
 
 from eval import results
+from eval.cli import resolve_suite
 from eval.monitors import RouteMonitor
 from eval.results import (
     atomic_write_json,
@@ -22,13 +24,17 @@ from eval.results import (
     write_outputs,
     write_record,
 )
+from eval.runner import spec_sha256
 from eval.scoring import RouteSummary, SuiteSummary, route_scores
+from scenarios.schema import ScenarioSpec
 
 
-def run_route(route_id: str, index: int, stop_at: float | None = None) -> tuple:
+def run_route(
+    route_id: str, index: int, stop_at: float | None = None, spec_sha256: str | None = None
+) -> tuple:
     """Drive a 100 m route at 10 m/s (optionally stopping at `stop_at` until blocked)."""
     m = straight_map()
-    meta = make_meta(route_id, index)
+    meta = dataclasses.replace(make_meta(route_id, index), spec_sha256=spec_sha256)
     monitor = RouteMonitor(straight_route(m, 100.0, route_id), m, meta)
 
     def ego_at(tick: int):
@@ -103,6 +109,26 @@ def test_resume_accepts_extra_meta_fields(tmp_path):
     record["meta"]["error"] = "RuntimeError: boom"
     save(tmp_path, meta, record, log)
     assert load_records(tmp_path, [meta]).records == (record,)
+
+
+def test_resume_drives_again_a_route_whose_spec_has_changed(tmp_path):
+    meta, record, log = run_route("RouteScenario_1_rep0", 0, spec_sha256="a" * 64)
+    assert record["meta"]["spec_sha256"] == "a" * 64
+    save(tmp_path, meta, record, log)
+    assert load_records(tmp_path, [meta]).records == (record,)
+    edited = dataclasses.replace(meta, spec_sha256="b" * 64)
+    loaded = load_records(tmp_path, [edited])
+    assert loaded.records == () and "scenario spec has changed" in loaded.invalid[0][1]
+    del record["meta"]["spec_sha256"]  # a record from before the digest
+    save(tmp_path, meta, record, log)
+    assert load_records(tmp_path, [edited]).records == (record,)
+
+
+def test_the_spec_digest_follows_every_field_and_nothing_else():
+    spec = resolve_suite("dev10").routes[0]
+    assert spec_sha256(spec) == spec_sha256(ScenarioSpec.model_validate(spec.model_dump()))
+    assert spec_sha256(spec) != spec_sha256(spec.model_copy(update={"seed": spec.seed + 1}))
+    assert spec_sha256(spec) != spec_sha256(spec.model_copy(update={"town": spec.town + "x"}))
 
 
 def test_record_from_disk_scores_the_same(tmp_path):

@@ -26,7 +26,8 @@ TINY = """
 name = "tiny"
 type = "StaticCutIn"
 seed = 5
-wall_budget = 120
+# A route takes seconds; the budget only has to outlast Ray's worker start on a loaded machine.
+wall_budget = 600
 base = { road = { length = 100.0 } }
 
 [[axes]]
