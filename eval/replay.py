@@ -185,7 +185,14 @@ def _write_mp4(out: Path, frames: Sequence[Image.Image], fps: float) -> None:
         raise ReportError(f"--out {out}: writing .mp4 needs imageio-ffmpeg (the viz extra)") from error
     with atomic_path(out) as tmp:
         writer = imageio_ffmpeg.write_frames(
-            str(tmp), SIZE, fps=fps, codec="libx264", pix_fmt_out="yuv420p", macro_block_size=2, quality=7
+            str(tmp),
+            SIZE,
+            fps=fps,
+            codec="libx264",
+            pix_fmt_out="yuv420p",
+            macro_block_size=2,
+            quality=7,
+            output_params=["-f", "mp4"],  # the temporary file's name does not say it
         )
         writer.send(None)
         try:

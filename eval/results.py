@@ -117,11 +117,12 @@ def atomic_write_bytes(path: Path, data: bytes) -> None:
 
 @contextmanager
 def atomic_path(path: Path) -> Iterator[Path]:
-    """A temporary file beside `path`, with its suffix (for writers that choose a format by it), that
-    the block writes and that replaces `path` only when the block succeeds; nothing is left on failure."""
+    """A temporary file beside `path` that the block writes and that replaces `path` only when the block
+    succeeds; nothing is left on failure. Its name ends in `.tmp`, so that globs such as `*.json` never
+    take the leftover of a killed process for a finished file."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, name = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=f".tmp{path.suffix}")
+    fd, name = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     os.close(fd)
     tmp = Path(name)
     try:

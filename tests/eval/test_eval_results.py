@@ -68,6 +68,13 @@ def test_failed_first_write_creates_nothing(tmp_path):
     assert list(tmp_path.iterdir()) == []
 
 
+def test_a_write_in_progress_is_no_json_file(tmp_path):
+    with results.atomic_path(tmp_path / "r.json") as tmp:
+        tmp.write_text("{")
+        assert list(tmp_path.glob("*.json")) == []  # what a killed writer leaves is never read as a record
+    assert (tmp_path / "r.json").read_text() == "{"
+
+
 def test_interrupted_rename_leaves_no_partial_file(tmp_path, monkeypatch):
     def fail(src, dst):
         raise KeyboardInterrupt
