@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import hashlib
 import importlib
+import inspect
 from pathlib import Path
 
 from agent.base import Agent
@@ -69,11 +70,13 @@ def make_agent(name: str, checkpoint: str | None = None, threads: int | None = N
         cls = getattr(module, class_name, None)
         if not callable(cls):
             raise AgentError(f"--agent {name}: module {module_name!r} has no class {class_name!r}")
+        arguments = {"checkpoint": checkpoint} if checkpoint else {}
         try:
-            agent = cls(checkpoint=checkpoint) if checkpoint else cls()
-        except TypeError as exc:
+            inspect.signature(cls).bind(**arguments)
+        except (TypeError, ValueError) as exc:
             taking = "with checkpoint=" if checkpoint else "without arguments"
             raise AgentError(f"--agent {name}: {class_name} cannot be made {taking} ({exc})") from None
+        agent = cls(**arguments)
         missing = [m for m in ("reset", "act") if not callable(getattr(agent, m, None))]
         if missing:
             raise AgentError(f"--agent {name}: {class_name} lacks {', '.join(missing)} of the Agent protocol")

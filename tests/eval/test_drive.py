@@ -89,6 +89,10 @@ def test_stop_agent_scores_near_zero_and_fail_under_exits_3(tmp_path, capsys):
         (["--agent", "os:NoSuchClass", *SMOKE], "has no class"),
         (["--agent", ":Agent", *SMOKE], "give module:Class, both parts non-empty"),
         (["--agent", "builtins:len", *SMOKE], "len cannot be made without arguments"),
+        (
+            ["--agent", "agent.expert:ExpertAgent", *SMOKE, "--checkpoint", "x"],
+            "cannot be made with checkpoint=",
+        ),
         (["--agent", "expert", *SMOKE, "--routes", ","], "--routes ',': no route id given"),
         (["--agent", "stop", *SMOKE, "--seed", "-1"], "--seed is -1: must be at least 0"),
     ],

@@ -75,6 +75,12 @@ def test_a_write_in_progress_is_no_json_file(tmp_path):
     assert (tmp_path / "r.json").read_text() == "{"
 
 
+def test_a_finished_file_has_the_mode_of_a_plain_write(tmp_path):
+    results.atomic_write_bytes(tmp_path / "atomic.bin", b"x")
+    (tmp_path / "plain.bin").write_bytes(b"x")
+    assert (tmp_path / "atomic.bin").stat().st_mode == (tmp_path / "plain.bin").stat().st_mode
+
+
 def test_interrupted_rename_leaves_no_partial_file(tmp_path, monkeypatch):
     def fail(src, dst):
         raise KeyboardInterrupt
