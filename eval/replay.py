@@ -21,8 +21,8 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from PIL import Image, ImageDraw
 
-from eval.report import ReportError, driven_path, infraction_points, read_record
-from eval.results import RECORDS_DIR, atomic_path, atomic_write_bytes, load_metric_info, record_path
+from eval.report import ReportError, driven_path, infraction_points, read_record, read_records
+from eval.results import atomic_path, atomic_write_bytes, load_metric_info, record_path
 from eval.scoring import is_success
 from sim.types import EGO_LWH
 
@@ -237,12 +237,8 @@ def write_failed_finals(run_dir: Path, record_dir: Path | None = None) -> list[P
     the files written, in route order. A failed route without a usable ego log is skipped with a
     warning."""
     run_dir = Path(run_dir)
-    files = sorted((run_dir / RECORDS_DIR).glob("*.json"))
-    if not files:
-        raise ReportError(f"{run_dir}: no records in {run_dir / RECORDS_DIR}")
-    records = sorted((read_record(f) for f in files), key=lambda r: r["index"])
     written = []
-    for record in records:
+    for record in read_records(run_dir):
         if is_success(record):
             continue
         try:

@@ -80,14 +80,19 @@ def read_record(path: Path) -> dict[str, Any]:
     return record
 
 
+def read_records(run_dir: Path) -> list[dict[str, Any]]:
+    """Every record under run_dir/records, by route index; ReportError where there is none or one is bad."""
+    files = sorted((Path(run_dir) / RECORDS_DIR).glob("*.json"))
+    if not files:
+        raise ReportError(f"{run_dir}: no records in {Path(run_dir) / RECORDS_DIR}")
+    return sorted((read_record(f) for f in files), key=lambda r: r["index"])
+
+
 def load_run(path: Path, route_ids: Collection[str] | None = None) -> Run:
     """The records and ego logs of a run directory (only those of `route_ids` when given); the summary
     covers the routes with records."""
     path = Path(path)
-    files = sorted((path / RECORDS_DIR).glob("*.json"))
-    if not files:
-        raise ReportError(f"{path}: no records in {path / RECORDS_DIR}")
-    records = tuple(sorted((read_record(f) for f in files), key=lambda r: r["index"]))
+    records = tuple(read_records(path))
     if route_ids is not None:
         records = tuple(r for r in records if r["route_id"] in route_ids)
     metas = [_meta(r) for r in records]

@@ -109,12 +109,6 @@ def claim_run_dir(run_dir: Path, plan_file: str, plan: Mapping[str, Any]) -> Non
     atomic_write_json(path, dict(plan))
 
 
-def atomic_write_bytes(path: Path, data: bytes) -> None:
-    """`atomic_write_text` for bytes."""
-    with atomic_path(path) as tmp:
-        tmp.write_bytes(data)
-
-
 # The process's umask, read once at import: os.umask can be read only by setting it.
 _UMASK = os.umask(0)
 os.umask(_UMASK)
@@ -148,6 +142,12 @@ def atomic_path(path: Path) -> Iterator[Path]:
 def _atomic_write(path: Path, write: Callable[[TextIO], object]) -> None:
     with atomic_path(path) as tmp, tmp.open("w", encoding="utf-8") as handle:
         write(handle)
+
+
+def atomic_write_bytes(path: Path, data: bytes) -> None:
+    """`atomic_write_text` for bytes."""
+    with atomic_path(path) as tmp:
+        tmp.write_bytes(data)
 
 
 # --------------------------------------------------------------------------------------------

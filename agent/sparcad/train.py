@@ -182,11 +182,6 @@ class RunState:
     optimizer: torch.optim.AdamW
 
 
-def _atomic_save(tensors: dict[str, torch.Tensor], metadata: dict[str, str], path: Path) -> None:
-    with atomic_path(path) as tmp:
-        save_file(tensors, str(tmp), metadata=metadata)
-
-
 def save_state(state: RunState, cfg: TrainConfig, path: Path) -> None:
     """Weights, AdamW moments and step counts, torch RNG, step and elapsed time; atomically."""
     tensors = {f"model.{k}": v.detach().contiguous() for k, v in state.model.state_dict().items()}
@@ -206,7 +201,8 @@ def save_state(state: RunState, cfg: TrainConfig, path: Path) -> None:
         "elapsed_s": repr(state.elapsed_s),
         "optim_steps": json.dumps(steps),
     }
-    _atomic_save(tensors, metadata, path)
+    with atomic_path(path) as tmp:
+        save_file(tensors, str(tmp), metadata=metadata)
 
 
 def load_state(path: Path, cfg: TrainConfig, model: SparcAdModel, optimizer: torch.optim.AdamW) -> RunState:
