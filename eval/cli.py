@@ -262,6 +262,7 @@ def cmd_train(args: argparse.Namespace) -> int:
             sequence_length=args.sequence_length,
             stage1_steps=args.stage1_steps,
             stage2_steps=args.stage2_steps,
+            stage3_steps=args.stage3_steps,
             lr=args.lr,
             standing_weight=args.standing_weight,
             braking_weight=args.braking_weight,
@@ -376,6 +377,13 @@ def build_parser() -> argparse.ArgumentParser:
     trainer.add_argument("--sequence-length", type=int, default=4, help="frames per streamed sequence")
     trainer.add_argument("--stage1-steps", type=int, default=300, help="perception steps (default 300)")
     trainer.add_argument("--stage2-steps", type=int, default=900, help="end-to-end steps (default 900)")
+    trainer.add_argument(
+        "--stage3-steps",
+        type=int,
+        default=0,
+        help="planner steps after them, with everything but the motion and planning head frozen (ours; "
+        "default 0)",
+    )
     trainer.add_argument("--lr", type=float, default=3e-4, help="peak AdamW learning rate")
     trainer.add_argument(
         "--standing-weight",

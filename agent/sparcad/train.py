@@ -1,8 +1,10 @@
 """Training SpaRC-AD (or its camera-only twin) on collected expert episodes, SparseDrive's two stages.
 
 Stage 1 (perception) trains detection, map and depth with the motion head not run; stage 2 trains
-everything end to end, motion and planning included. Each stage has its own AdamW optimiser and cosine
-schedule with linear warm-up, as SparseDrive's stage 2 starts a fresh schedule from the stage-1 weights.
+everything end to end, motion and planning included. An optional stage 3 (ours, `stage3_steps`) trains
+the motion and planning head alone, with the rest frozen and in inference mode, so that planner steps
+cost no backward pass through the encoders. Each stage has its own AdamW optimiser and cosine schedule
+with linear warm-up, as SparseDrive's stage 2 starts a fresh schedule from the stage-1 weights.
 One optimiser step is one frame of `batch` streams (`agent.sparcad.dataset`: sequences of consecutive
 ticks, the temporal memory carried inside a sequence).
 
@@ -57,6 +59,7 @@ STATE_FORMAT = "sparc-sim/train-state-1"
 # Third entropy word of the ego-status draw. Not 0: SeedSequence pads entropy with zeros, so
 # [seed, number, 0] would repeat the sequence's own draw [seed, number] (SequenceSampler.ref).
 EGO_STATUS_STREAM = 1
+PLANNER = "motion_head"  # the part stage 3 trains
 
 
 class TrainError(ValueError):
@@ -80,6 +83,9 @@ class TrainConfig:
     frame_interval: int = 1
     stage1_steps: int = 300
     stage2_steps: int = 900
+    # Planner steps with perception frozen: about a third of an end-to-end step's time here, so the
+    # planner sees several times the frames in the same wall time (docs/training.md).
+    stage3_steps: int = 0
     lr: float = 3e-4
     weight_decay: float = 1e-3
     warmup_steps: int = 100
@@ -104,7 +110,7 @@ class TrainConfig:
         for name in ("batch", "sequence_length", "frame_interval", "validation_sequences", "anchor_stride"):
             if getattr(self, name) < 1:
                 raise TrainError(f"--{name.replace('_', '-')} is {getattr(self, name)}: must be at least 1")
-        for name in ("stage1_steps", "stage2_steps", "epoch_steps"):
+        for name in ("stage1_steps", "stage2_steps", "stage3_steps", "epoch_steps"):
             value = getattr(self, name)
             if value < 0 or value % self.sequence_length:
                 raise TrainError(
@@ -132,7 +138,7 @@ class TrainConfig:
 
     @property
     def total_steps(self) -> int:
-        return self.stage1_steps + self.stage2_steps
+        return self.stage1_steps + self.stage2_steps + self.stage3_steps
 
     def model_config(self) -> ModelConfig:
         base = get_config(self.config, self.radar)
@@ -144,13 +150,15 @@ class TrainConfig:
         )
 
     def stage(self, step: int) -> int:
-        return 1 if step < self.stage1_steps else 2
+        if step < self.stage1_steps:
+            return 1
+        return 2 if step < self.stage1_steps + self.stage2_steps else 3
 
     def learning_rate(self, step: int) -> float:
         """Cosine from `lr` to 0 over each stage after a linear warm-up."""
-        start, length = (
-            (0, self.stage1_steps) if self.stage(step) == 1 else (self.stage1_steps, self.stage2_steps)
-        )
+        lengths = (self.stage1_steps, self.stage2_steps, self.stage3_steps)
+        stage = self.stage(step)
+        start, length = sum(lengths[: stage - 1]), lengths[stage - 1]
         k = step - start
         if k < self.warmup_steps:
             return self.lr * (k + 1) / self.warmup_steps
@@ -164,8 +172,24 @@ def ego_status_shown(seed: int, number: int, dropout: float) -> bool:
     return bool(np.random.default_rng([seed, number, EGO_STATUS_STREAM]).random() >= dropout)
 
 
+def set_stage(model: SparcAdModel, stage: int) -> None:
+    """Training mode for `stage`: in stage 3 every part but the motion head is frozen and in inference
+    mode (BatchNorm on its running statistics, as the agent drives); otherwise everything trains."""
+    model.train()
+    frozen = stage == 3
+    for name, part in model.named_children():
+        if name != PLANNER:
+            part.requires_grad_(not frozen)
+            if frozen:
+                part.eval()
+                # The last end-to-end step's gradients would otherwise count in every later clip norm.
+                for parameter in part.parameters():
+                    parameter.grad = None
+
+
 def make_optimizer(model: SparcAdModel, cfg: TrainConfig) -> torch.optim.AdamW:
-    """AdamW; no weight decay on norms, biases and embeddings (one-dimensional parameters)."""
+    """AdamW over the parameters that train; no weight decay on norms, biases and embeddings
+    (one-dimensional parameters)."""
     decay = [p for p in model.parameters() if p.requires_grad and p.dim() > 1]
     no_decay = [p for p in model.parameters() if p.requires_grad and p.dim() <= 1]
     return torch.optim.AdamW(
@@ -205,8 +229,11 @@ def save_state(state: RunState, cfg: TrainConfig, path: Path) -> None:
         save_file(tensors, str(tmp), metadata=metadata)
 
 
-def load_state(path: Path, cfg: TrainConfig, model: SparcAdModel, optimizer: torch.optim.AdamW) -> RunState:
-    """Restore a run state into a freshly built model and optimiser; TrainError on any mismatch."""
+def load_state(
+    path: Path, cfg: TrainConfig, model: SparcAdModel, optimizer_for: Callable[[int], torch.optim.AdamW]
+) -> RunState:
+    """Restore a run state into a freshly built model and into `optimizer_for(step)`, the optimiser of
+    the saved step's stage; TrainError on any mismatch."""
     try:
         with safe_open(str(path), framework="pt") as f:
             meta = f.metadata() or {}
@@ -229,6 +256,7 @@ def load_state(path: Path, cfg: TrainConfig, model: SparcAdModel, optimizer: tor
         raise TrainError(f"{path}: not a readable training state ({exc})") from None
     model.load_state_dict({k[len("model.") :]: v for k, v in tensors.items() if k.startswith("model.")})
     steps = json.loads(meta["optim_steps"])
+    optimizer = optimizer_for(int(meta["step"]))
     opt = optimizer.state_dict()
     opt["state"] = {
         int(i): {
@@ -302,11 +330,17 @@ def train(
     anchors = _anchors(run, train_files, model_cfg, cfg)
     torch.manual_seed(cfg.seed)
     model = SparcAdModel(model_cfg, anchors)
-    optimizer = make_optimizer(model, cfg)
-    state = RunState(0, 0.0, model, optimizer)
+
+    def optimizer_for(step: int) -> torch.optim.AdamW:
+        """The optimiser a state saved before `step` holds: that of the stage of the last step taken."""
+        set_stage(model, cfg.stage(max(step - 1, 0)))
+        return make_optimizer(model, cfg)
+
+    state = RunState(0, 0.0, model, optimizer_for(0))
     if resume:
-        state = load_state(state_path, cfg, model, optimizer)
+        state = load_state(state_path, cfg, model, optimizer_for)
         logger.info("resuming %s at step %d", run, state.step)
+    optimizer = state.optimizer
     losses_path, metrics_path = run / "losses.jsonl", run / "metrics.jsonl"
     _truncate_jsonl(losses_path, state.step)
     _truncate_jsonl(metrics_path, state.step)
@@ -321,7 +355,6 @@ def train(
     last_save = time.monotonic()
     streams: list = []
     known: torch.Tensor | None = None
-    model.train()
 
     def elapsed() -> float:
         return time.monotonic() - started
@@ -342,8 +375,9 @@ def train(
         step = state.step
         frame = step % cfg.sequence_length
         if frame == 0:
+            stage_starts = step > 0 and cfg.stage(step) != cfg.stage(step - 1)
             boundary_due = step > 0 and (
-                time.monotonic() - last_save >= cfg.checkpoint_minutes * 60 or step == cfg.stage1_steps
+                time.monotonic() - last_save >= cfg.checkpoint_minutes * 60 or stage_starts
             )
             if boundary_due:
                 state.elapsed_s = elapsed()
@@ -353,8 +387,8 @@ def train(
                 state.elapsed_s = elapsed()
                 save_state(state, cfg, state_path)
                 return state_path
-            if step == cfg.stage1_steps and step > 0:
-                state.optimizer = optimizer = make_optimizer(model, cfg)
+            if stage_starts:
+                state.optimizer = optimizer = optimizer_for(step + 1)
             number = step // cfg.sequence_length
             numbers = range(number * cfg.batch, (number + 1) * cfg.batch)
             refs = [sampler.ref(cfg.seed, n) for n in numbers]
@@ -367,7 +401,7 @@ def train(
         lr = cfg.learning_rate(step)
         for group in optimizer.param_groups:
             group["lr"] = lr
-        outputs = model(inputs, with_depth=True, with_motion=stage == 2, ego_status_known=known)
+        outputs = model(inputs, with_depth=stage < 3, with_motion=stage >= 2, ego_status_known=known)
         losses = compute_losses(outputs, inputs.command, targets, model_cfg)
         optimizer.zero_grad(set_to_none=True)
         losses["total"].backward()
@@ -380,9 +414,10 @@ def train(
         if progress is not None:
             progress(state.step, cfg.total_steps, {"stage": stage, **values})
         at_epoch = cfg.epoch_steps and state.step % cfg.epoch_steps == 0
-        if (at_epoch or state.step in (cfg.stage1_steps, cfg.total_steps)) and val_renderer is not None:
-            metrics = validate(model, val_renderer, cfg, with_motion=cfg.stage(state.step - 1) == 2)
-            model.train()
+        stage_ends = state.step == cfg.total_steps or cfg.stage(state.step) != stage
+        if (at_epoch or stage_ends) and val_renderer is not None:
+            metrics = validate(model, val_renderer, cfg, with_motion=stage >= 2)
+            set_stage(model, stage)
             row = {"step": state.step, "stage": stage, "elapsed_s": round(elapsed(), 1), **metrics}
             _append_jsonl(metrics_path, row)
             logger.info("validation at step %d: %s", state.step, json.dumps(metrics, sort_keys=True))

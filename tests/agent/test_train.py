@@ -102,14 +102,16 @@ def _state(run):
 
 
 def test_resume_reproduces_the_uninterrupted_run(tiny_data, tiny_registered, tmp_path):
-    cfg = _settings(tiny_data, stage1_steps=4, stage2_steps=4)
+    cfg = _settings(tiny_data, stage1_steps=4, stage2_steps=4, stage3_steps=4)
     straight, interrupted = tmp_path / "straight", tmp_path / "interrupted"
     train(cfg, straight)
     train(cfg, interrupted, stop_at_step=2)
     assert _state(interrupted)[1]["step"] == "2"
-    train(cfg, interrupted, resume=True, stop_at_step=6)  # across the stage boundary (fresh optimiser)
+    # Across each stage boundary (a fresh optimiser; from stage 3 on, over the motion head alone).
+    train(cfg, interrupted, resume=True, stop_at_step=6)
+    train(cfg, interrupted, resume=True, stop_at_step=10)
     with (interrupted / "losses.jsonl").open("a") as f:
-        f.write('{"step": 7, "total')  # a row cut short by the kill
+        f.write('{"step": 11, "total')  # a row cut short by the kill
     train(cfg, interrupted, resume=True)
     a, meta_a = _state(straight)
     b, meta_b = _state(interrupted)
@@ -120,6 +122,33 @@ def test_resume_reproduces_the_uninterrupted_run(tiny_data, tiny_registered, tmp
     assert strip == [
         {k: v for k, v in r.items() if k != "elapsed_s"} for r in _rows(interrupted / "losses.jsonl")
     ]
+
+
+def test_stage_three_trains_the_motion_head_alone(tiny_data, tiny_registered, tmp_path):
+    cfg = _settings(tiny_data, stage3_steps=4, epoch_steps=0)
+    before, after = tmp_path / "before", tmp_path / "after"
+    train(cfg, before, stop_at_step=4)  # the state at the end of stage 2
+    train(cfg, after)
+    a, b = _state(before)[0], _state(after)[0]
+    weights = [k for k in a if k.startswith("model.")]
+    planner = [k for k in weights if k.startswith("model.motion_head.")]
+    assert planner and len(planner) < len(weights)
+    for name in weights:
+        if name in planner:
+            continue
+        # BatchNorm's running statistics included: the frozen parts run in inference mode.
+        assert torch.equal(a[name], b[name]), name
+    assert any(not torch.equal(a[k], b[k]) for k in planner)
+    losses = _rows(after / "losses.jsonl")
+    assert [r["stage"] for r in losses] == [1, 1, 2, 2, 3, 3, 3, 3]
+    assert all("depth" not in r and "plan_reg" in r for r in losses[4:])
+    assert [r["lr"] for r in losses[4:]] == [cfg.learning_rate(s) for s in range(4, 8)]
+    assert losses[4]["lr"] == pytest.approx(cfg.lr / cfg.warmup_steps)  # a fresh warm-up
+    metrics = _rows(after / "metrics.jsonl")
+    assert [r["step"] for r in metrics] == [2, 4, 8]
+    # The perception outputs are those at the end of stage 2; the plans are not.
+    assert metrics[2]["det_mAP"] == metrics[1]["det_mAP"] and metrics[2]["map_mAP"] == metrics[1]["map_mAP"]
+    assert metrics[2]["plan_L2_3s"] != metrics[1]["plan_L2_3s"]
 
 
 def test_ego_status_dropout_hides_the_drawn_sequences_and_resumes_exactly(
@@ -187,6 +216,8 @@ def test_runs_refuse_to_overwrite_or_resume_with_other_settings(tiny_data, tiny_
 def test_bad_settings_are_one_line_errors(tmp_path, capsys):
     with pytest.raises(TrainError, match="--stage1-steps is 3: must be a non-negative multiple of"):
         TrainConfig(data="x", stage1_steps=3, sequence_length=2)
+    with pytest.raises(TrainError, match="--stage3-steps is 6: must be a non-negative multiple of"):
+        TrainConfig(data="x", stage3_steps=6, sequence_length=4)
     with pytest.raises(TrainError, match="--validation-fraction"):
         TrainConfig(data="x", validation_fraction=1.0)
     with pytest.raises(TrainError, match="--lr is -0.001: allowed finite lr > 0"):
