@@ -232,8 +232,8 @@ def save_state(state: RunState, cfg: TrainConfig, path: Path) -> None:
 def load_state(
     path: Path, cfg: TrainConfig, model: SparcAdModel, optimizer_for: Callable[[int], torch.optim.AdamW]
 ) -> RunState:
-    """Restore a run state into a freshly built model and into `optimizer_for(step)`, the optimiser of
-    the saved step's stage; TrainError on any mismatch."""
+    """Restore a run state into a freshly built model and into `optimizer_for(step)`, the optimiser for
+    the saved step; TrainError on any mismatch."""
     try:
         with safe_open(str(path), framework="pt") as f:
             meta = f.metadata() or {}
@@ -331,14 +331,14 @@ def train(
     torch.manual_seed(cfg.seed)
     model = SparcAdModel(model_cfg, anchors)
 
-    def optimizer_for(step: int) -> torch.optim.AdamW:
-        """The optimiser a state saved before `step` holds: that of the stage of the last step taken."""
-        set_stage(model, cfg.stage(max(step - 1, 0)))
+    def optimizer_for_stage(stage: int) -> torch.optim.AdamW:
+        set_stage(model, stage)
         return make_optimizer(model, cfg)
 
-    state = RunState(0, 0.0, model, optimizer_for(0))
+    state = RunState(0, 0.0, model, optimizer_for_stage(cfg.stage(0)))
     if resume:
-        state = load_state(state_path, cfg, model, optimizer_for)
+        # A state saved at step s holds the optimiser of the stage its last step (s - 1) was in.
+        state = load_state(state_path, cfg, model, lambda s: optimizer_for_stage(cfg.stage(max(s - 1, 0))))
         logger.info("resuming %s at step %d", run, state.step)
     optimizer = state.optimizer
     losses_path, metrics_path = run / "losses.jsonl", run / "metrics.jsonl"
@@ -388,7 +388,7 @@ def train(
                 save_state(state, cfg, state_path)
                 return state_path
             if stage_starts:
-                state.optimizer = optimizer = optimizer_for(step + 1)
+                state.optimizer = optimizer = optimizer_for_stage(cfg.stage(step))
             number = step // cfg.sequence_length
             numbers = range(number * cfg.batch, (number + 1) * cfg.batch)
             refs = [sampler.ref(cfg.seed, n) for n in numbers]
