@@ -1,4 +1,5 @@
-"""Training SpaRC-AD (or its camera-only twin) on collected expert episodes, SparseDrive's two stages.
+"""Training SpaRC-AD (or its camera-only twin) on collected expert episodes: SparseDrive's two stages
+and an optional planner stage.
 
 Stage 1 (perception) trains detection, map and depth with the motion head not run; stage 2 trains
 everything end to end, motion and planning included. An optional stage 3 (ours, `stage3_steps`) trains
@@ -59,7 +60,7 @@ STATE_FORMAT = "sparc-sim/train-state-1"
 # Third entropy word of the ego-status draw. Not 0: SeedSequence pads entropy with zeros, so
 # [seed, number, 0] would repeat the sequence's own draw [seed, number] (SequenceSampler.ref).
 EGO_STATUS_STREAM = 1
-PLANNER = "motion_head"  # the part stage 3 trains
+PLANNER_PART = "motion_head"  # the submodule stage 3 trains
 
 
 class TrainError(ValueError):
@@ -83,7 +84,7 @@ class TrainConfig:
     frame_interval: int = 1
     stage1_steps: int = 300
     stage2_steps: int = 900
-    # Planner steps with perception frozen: about a third of an end-to-end step's time here, so the
+    # Planner steps with perception frozen: about a quarter of an end-to-end step's time here, so the
     # planner sees several times the frames in the same wall time (docs/training.md).
     stage3_steps: int = 0
     lr: float = 3e-4
@@ -178,7 +179,7 @@ def set_stage(model: SparcAdModel, stage: int) -> None:
     model.train()
     frozen = stage == 3
     for name, part in model.named_children():
-        if name != PLANNER:
+        if name != PLANNER_PART:
             part.requires_grad_(not frozen)
             if frozen:
                 part.eval()
@@ -335,11 +336,12 @@ def train(
         set_stage(model, stage)
         return make_optimizer(model, cfg)
 
-    state = RunState(0, 0.0, model, optimizer_for_stage(cfg.stage(0)))
     if resume:
         # A state saved at step s holds the optimiser of the stage its last step (s - 1) was in.
         state = load_state(state_path, cfg, model, lambda s: optimizer_for_stage(cfg.stage(max(s - 1, 0))))
         logger.info("resuming %s at step %d", run, state.step)
+    else:
+        state = RunState(0, 0.0, model, optimizer_for_stage(cfg.stage(0)))
     optimizer = state.optimizer
     losses_path, metrics_path = run / "losses.jsonl", run / "metrics.jsonl"
     _truncate_jsonl(losses_path, state.step)
@@ -392,7 +394,10 @@ def train(
             number = step // cfg.sequence_length
             numbers = range(number * cfg.batch, (number + 1) * cfg.batch)
             refs = [sampler.ref(cfg.seed, n) for n in numbers]
-            streams = [renderer.render(ref, cfg.sequence_length, cfg.frame_interval) for ref in refs]
+            depth_labels = cfg.stage(step) < 3  # stage 3 trains no depth head
+            streams = [
+                renderer.render(ref, cfg.sequence_length, cfg.frame_interval, depth_labels) for ref in refs
+            ]
             if cfg.ego_status_dropout:
                 known = torch.tensor([ego_status_shown(cfg.seed, n, cfg.ego_status_dropout) for n in numbers])
             model.reset_memory()

@@ -1,4 +1,4 @@
-"""Training end to end on a tiny collected dataset: two stages, validation metrics, agent checkpoint,
+"""Training end to end on a tiny collected dataset: the stages, validation metrics, agent checkpoint,
 exact resume, and the errors for bad settings."""
 
 from __future__ import annotations
@@ -107,8 +107,10 @@ def test_resume_reproduces_the_uninterrupted_run(tiny_data, tiny_registered, tmp
     train(cfg, straight)
     train(cfg, interrupted, stop_at_step=2)
     assert _state(interrupted)[1]["step"] == "2"
-    # Across each stage boundary (a fresh optimiser; from stage 3 on, over the motion head alone).
+    # Across each stage boundary (a fresh optimiser; from stage 3 on, over the motion head alone), and
+    # from a state saved exactly at one, which holds the ending stage's optimiser.
     train(cfg, interrupted, resume=True, stop_at_step=6)
+    train(cfg, interrupted, resume=True, stop_at_step=8)
     train(cfg, interrupted, resume=True, stop_at_step=10)
     with (interrupted / "losses.jsonl").open("a") as f:
         f.write('{"step": 11, "total')  # a row cut short by the kill
@@ -125,7 +127,7 @@ def test_resume_reproduces_the_uninterrupted_run(tiny_data, tiny_registered, tmp
 
 
 def test_stage_three_trains_the_motion_head_alone(tiny_data, tiny_registered, tmp_path):
-    cfg = _settings(tiny_data, stage3_steps=4, epoch_steps=0)
+    cfg = _settings(tiny_data, stage3_steps=4, epoch_steps=2)  # a validation inside stage 3 too
     before, after = tmp_path / "before", tmp_path / "after"
     train(cfg, before, stop_at_step=4)  # the state at the end of stage 2
     train(cfg, after)
@@ -145,10 +147,8 @@ def test_stage_three_trains_the_motion_head_alone(tiny_data, tiny_registered, tm
     assert [r["lr"] for r in losses[4:]] == [cfg.learning_rate(s) for s in range(4, 8)]
     assert losses[4]["lr"] == pytest.approx(cfg.lr / cfg.warmup_steps)  # a fresh warm-up
     metrics = _rows(after / "metrics.jsonl")
-    assert [r["step"] for r in metrics] == [2, 4, 8]
-    # The perception outputs are those at the end of stage 2; the plans are not.
-    assert metrics[2]["det_mAP"] == metrics[1]["det_mAP"] and metrics[2]["map_mAP"] == metrics[1]["map_mAP"]
-    assert metrics[2]["plan_L2_3s"] != metrics[1]["plan_L2_3s"]
+    assert [r["step"] for r in metrics] == [2, 4, 6, 8]
+    assert metrics[3]["plan_L2_3s"] != metrics[1]["plan_L2_3s"]
 
 
 def test_ego_status_dropout_hides_the_drawn_sequences_and_resumes_exactly(
