@@ -84,7 +84,7 @@ class TrainConfig:
     frame_interval: int = 1
     stage1_steps: int = 300
     stage2_steps: int = 900
-    # Planner steps with perception frozen: about a quarter of an end-to-end step's time here, so the
+    # Planner steps with perception frozen: a quarter to a third of an end-to-end step's time here, so the
     # planner sees several times the frames in the same wall time (docs/training.md).
     stage3_steps: int = 0
     lr: float = 3e-4
@@ -376,8 +376,10 @@ def train(
     while state.step < cfg.total_steps:
         step = state.step
         frame = step % cfg.sequence_length
+        stage = cfg.stage(step)
+        trains_depth = stage < 3  # stage 3 trains the planner alone
         if frame == 0:
-            stage_starts = step > 0 and cfg.stage(step) != cfg.stage(step - 1)
+            stage_starts = step > 0 and stage != cfg.stage(step - 1)
             boundary_due = step > 0 and (
                 time.monotonic() - last_save >= cfg.checkpoint_minutes * 60 or stage_starts
             )
@@ -390,23 +392,22 @@ def train(
                 save_state(state, cfg, state_path)
                 return state_path
             if stage_starts:
-                state.optimizer = optimizer = optimizer_for_stage(cfg.stage(step))
+                state.optimizer = optimizer = optimizer_for_stage(stage)
             number = step // cfg.sequence_length
             numbers = range(number * cfg.batch, (number + 1) * cfg.batch)
             refs = [sampler.ref(cfg.seed, n) for n in numbers]
-            depth_labels = cfg.stage(step) < 3  # stage 3 trains no depth head
             streams = [
-                renderer.render(ref, cfg.sequence_length, cfg.frame_interval, depth_labels) for ref in refs
+                renderer.render(ref, cfg.sequence_length, cfg.frame_interval, with_depth=trains_depth)
+                for ref in refs
             ]
             if cfg.ego_status_dropout:
                 known = torch.tensor([ego_status_shown(cfg.seed, n, cfg.ego_status_dropout) for n in numbers])
             model.reset_memory()
         inputs, targets = batch_frame(streams, frame)
-        stage = cfg.stage(step)
         lr = cfg.learning_rate(step)
         for group in optimizer.param_groups:
             group["lr"] = lr
-        outputs = model(inputs, with_depth=stage < 3, with_motion=stage >= 2, ego_status_known=known)
+        outputs = model(inputs, with_depth=trains_depth, with_motion=stage >= 2, ego_status_known=known)
         losses = compute_losses(outputs, inputs.command, targets, model_cfg)
         optimizer.zero_grad(set_to_none=True)
         losses["total"].backward()
