@@ -4,12 +4,14 @@ A step is `agent.act(observation)`: tensors from the Observation, the model, the
 The observations are synthetic but of the real shapes (six cameras at the config's resolution, radar
 points as a rig of five radars returns them over the config's sweeps) and consecutive in time, so the
 temporal queues are in use. Camera-only and radar steps alternate, so on a shared machine both meet the
-same load; the table gives the median and the fastest step. FLOPs are counted with torch's
+same load; the table gives the median and the fastest step. Radar's share is the geometric mean of the
+per-step ratios (each radar step against the camera-only step just before it, so the two met the same
+phase of a machine whose speed drifts), with a 95 % t-interval over the steps. FLOPs are counted with torch's
 FlopCounterMode (convolutions, matrix products, attention; not the gathers and element-wise work), and
 the achieved rate is set against a large float32 matrix product timed in the same run, the machine's
 practical peak.
 
-    python bench/agent.py [--threads 2] [--steps 20] [--configs small,paper]
+    python bench/agent.py [--threads 2] [--steps 40] [--configs small,paper]
 
 Goal (issue 4): `small` at most 100 ms per step with radar, radar adding at most 25 % to camera-only.
 """
@@ -18,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import math
 import statistics
 import sys
 import tempfile
@@ -37,12 +40,14 @@ from agent.sparcad.config import ModelConfig, get_config  # noqa: E402
 from agent.sparcad.inputs import observation_to_inputs  # noqa: E402
 from agent.sparcad.model import SparcAdModel  # noqa: E402
 from bench.machine import describe  # noqa: E402
+from eval.paired import PairedDifference, paired_difference  # noqa: E402
 from sensors.radar import RADAR_FIELDS  # noqa: E402
 from sensors.rig import Rig  # noqa: E402
 from sim.types import Command, Observation  # noqa: E402
 
 logger = logging.getLogger("bench.agent")
 POINTS_PER_SWEEP = 70  # five radars together, as the smoke routes give (about 200 over 3 sweeps)
+GOAL_MS, GOAL_SHARE = 100.0, 0.25  # issue 4: `small` with radar, and radar's share of the camera-only step
 
 
 def matmul_peak(n: int = 2048, repeats: int = 10) -> float:
@@ -90,7 +95,23 @@ def agent_for(cfg: ModelConfig, folder: Path) -> SparcAdAgent:
     return SparcAdAgent(path, radar=cfg.radar)
 
 
-def bench(name: str, steps: int, folder: Path) -> dict[bool, dict[str, float]]:
+def radar_share(camera_s: list[float], radar_s: list[float]) -> PairedDifference:
+    """Step times (s) of camera-only and radar steps taken in turn -> the log of their per-step ratio,
+    radar over camera-only: mean and 95 % t-interval over the steps (exp gives the ratio)."""
+    if len(camera_s) != len(radar_s):
+        raise ValueError(f"paired steps needed, got {len(camera_s)} camera-only and {len(radar_s)} radar")
+    logs = [math.log(r / c) for c, r in zip(camera_s, radar_s, strict=True)]
+    return paired_difference(dict(enumerate(logs)), dict.fromkeys(range(len(logs)), 0.0))
+
+
+def goal_verdict(share: PairedDifference, goal: float) -> str:
+    """Whether the share's interval lies below the goal (met), above it (missed) or holds it (undecided)."""
+    if math.expm1(share.high) <= goal:
+        return "met"
+    return "missed" if math.expm1(share.low) > goal else "undecided"
+
+
+def bench(name: str, steps: int, folder: Path) -> tuple[dict[bool, dict[str, float]], PairedDifference]:
     """Camera-only and radar steps interleaved, so both meet the same load on a shared machine."""
     agents, observations, times = {}, {}, {False: [], True: []}
     flops = {}
@@ -119,15 +140,17 @@ def bench(name: str, steps: int, folder: Path) -> dict[bool, dict[str, float]]:
             "gflop": flops[radar],
             "gflops": flops[radar] / median,
         }
-    return results
+    return results, radar_share(times[False], times[True])
 
 
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--threads", type=int, default=2)
-    parser.add_argument("--steps", type=int, default=20, help="timed steps of `small` (paper runs a quarter)")
+    parser.add_argument("--steps", type=int, default=40, help="timed steps of `small` (paper runs a quarter)")
     parser.add_argument("--configs", default="small,paper")
     args = parser.parse_args(argv)
+    if args.steps < 2:
+        parser.error(f"--steps must be at least 2 (radar's share needs two paired steps), got {args.steps}")
     logging.basicConfig(level=logging.INFO, format="%(message)s", stream=sys.stdout)
     logging.getLogger("agent").setLevel(logging.ERROR)
     logger.info("%s", describe())
@@ -140,7 +163,9 @@ def main(argv: list[str] | None = None) -> None:
     logger.info("|---|---|---|---|---|---|---|")
     for name in args.configs.split(","):
         with tempfile.TemporaryDirectory() as folder:
-            results = bench(name, args.steps if name == "small" else max(3, args.steps // 4), Path(folder))
+            results, share = bench(
+                name, args.steps if name == "small" else max(3, args.steps // 4), Path(folder)
+            )
         for radar, r in results.items():
             logger.info(
                 "| %s | %s | %.1f | %.1f | %.2f | %.1f | %.0f %% |",
@@ -148,7 +173,19 @@ def main(argv: list[str] | None = None) -> None:
                 100 * r["gflops"] / peak,
             )  # fmt: skip
         extra = results[True]["median_ms"] / results[False]["median_ms"] - 1
-        logger.info("%s: radar adds %.0f %% to the camera-only step (medians)", name, 100 * extra)
+        logger.info(
+            "%s: radar adds %.1f %% [%.1f, %.1f] to the camera-only step (per-step ratios, 95 %% interval);"
+            " %.1f %% by the medians",
+            name, 100 * math.expm1(share.mean), 100 * math.expm1(share.low), 100 * math.expm1(share.high),
+            100 * extra,
+        )  # fmt: skip
+        if name == "small":
+            latency = results[True]["median_ms"]
+            logger.info(
+                "goal: small with radar at most %.0f ms: %s (%.1f ms); radar at most +%.0f %%: %s",
+                GOAL_MS, "met" if latency <= GOAL_MS else "missed", latency, 100 * GOAL_SHARE,
+                goal_verdict(share, GOAL_SHARE),
+            )  # fmt: skip
     logger.info("peak re-measured at the end: %.1f GFLOP/s", matmul_peak())
 
 
