@@ -5,9 +5,11 @@ The observations are synthetic but of the real shapes (six cameras at the config
 points as a rig of five radars returns them over the config's sweeps) and consecutive in time, so the
 temporal queues are in use. Camera-only and radar steps alternate, so on a shared machine both meet the
 same load; the table gives the median and the fastest step. Radar's share is the geometric mean of the
-per-step ratios (each radar step against the camera-only step just before it, so the two met the same
-phase of a machine whose speed drifts), with a 95 % t-interval over the steps. FLOPs are counted with torch's
-FlopCounterMode (convolutions, matrix products, attention; not the gathers and element-wise work), and
+per-step ratios, each radar step against the camera-only step beside it (so the two met the same phase of
+a machine whose speed drifts; which of the two runs first alternates, so a drift within a pair cancels),
+with a 95 % t-interval over the steps (taken as independent, which neighbouring steps are not quite).
+FLOPs are counted on a step with the temporal queue in use, with torch's FlopCounterMode (convolutions,
+matrix products, attention; not the gathers and element-wise work), and
 the achieved rate is set against a large float32 matrix product timed in the same run, the machine's
 practical peak.
 
@@ -120,13 +122,17 @@ def bench(name: str, steps: int, folder: Path) -> tuple[dict[bool, dict[str, flo
         agent = agents[radar] = agent_for(cfg, folder)
         rng = np.random.default_rng(0)
         observations[radar] = [observation(cfg, agent.rig(), i, rng) for i in range(steps + 2)]
-        inputs = observation_to_inputs(observations[radar][0], cfg, np.eye(4), False, 0.0)
+        first, second = (
+            observation_to_inputs(observations[radar][i], cfg, np.eye(4), i > 0, 0.1 * i) for i in (0, 1)
+        )
+        with torch.no_grad():
+            agent.model(first)  # fills the temporal queue that the counted step reads
         with FlopCounterMode(display=False) as counter:  # its module hooks need autograd on
-            agent.model.decode(agent.model(inputs), inputs.command)
+            agent.model.decode(agent.model(second), second.command)
         flops[radar] = counter.get_total_flops() / 1e9
         agent.reset(RouteInfo("bench", np.zeros((2, 2)), 0))
     for step in range(steps + 2):
-        for radar in (False, True):
+        for radar in (False, True) if step % 2 == 0 else (True, False):
             start = time.perf_counter()
             agents[radar].act(observations[radar][step])
             if step >= 2:  # two warm-up steps fill the temporal queues

@@ -31,7 +31,17 @@ def test_the_interval_is_student_t_over_the_log_ratios():
     half = 3.182446305284263 * sd / 2  # t(0.975, 3 degrees of freedom) * sd / sqrt(4)
     assert share.mean == pytest.approx(mean)
     assert (share.low, share.high) == (pytest.approx(mean - half), pytest.approx(mean + half))
-    assert goal_verdict(share, 0.25) == "undecided"  # the geometric mean, 1.241, lies inside
+    assert goal_verdict(share, 0.25) == "undecided"  # +25 % lies inside the interval, [-0.6 %, +54.9 %]
+    assert math.expm1(share.low) == pytest.approx(-0.006, abs=5e-4)
+    assert math.expm1(share.high) == pytest.approx(0.549, abs=5e-4)
+
+
+def test_a_share_whose_whole_interval_lies_above_the_goal_misses_it():
+    ratios = [1.30, 1.34, 1.30, 1.34]  # geometric mean 1.320, interval about [1.284, 1.357]
+    share = radar_share([0.1] * 4, [0.1 * r for r in ratios])
+    assert goal_verdict(share, 0.25) == "missed"
+    assert goal_verdict(share, 0.30) == "undecided"  # mean above the goal, lower end below it
+    assert goal_verdict(share, 0.36) == "met"
 
 
 def test_unpaired_step_times_are_refused():
