@@ -284,10 +284,21 @@ def save_anchors(tables: AnchorTables, path: Path) -> None:
 
 
 def load_anchors(path: str | Path) -> AnchorTables:
-    """Anchor tables written by `save_anchors` (safetensors; nothing is unpickled)."""
-    with safe_open(str(path), framework="np") as f:
-        source = (f.metadata() or {}).get("source", str(path))
-        arrays = {name: f.get_tensor(name).astype(np.float64) for name in TABLES}
+    """Anchor tables written by `save_anchors` (safetensors; nothing is unpickled). ValueError, one line
+    naming the file, for a file that is not such tables."""
+    try:
+        with safe_open(str(path), framework="np") as f:
+            missing = [name for name in TABLES if name not in f.keys()]
+            if missing:
+                raise ValueError(
+                    f"anchor tables {path}: table '{missing[0]}' missing (needs {', '.join(TABLES)})"
+                )
+            source = (f.metadata() or {}).get("source", str(path))
+            arrays = {name: f.get_tensor(name).astype(np.float64) for name in TABLES}
+    except ValueError:
+        raise
+    except Exception as exc:  # OSError, or safetensors' own error type for a damaged file
+        raise ValueError(f"anchor tables {path}: not a readable safetensors file ({exc})") from None
     return AnchorTables(source=source, **arrays)
 
 

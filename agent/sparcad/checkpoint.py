@@ -57,6 +57,16 @@ class Provenance:
     created: str = ""
 
 
+PROVENANCE_TYPES = {
+    "data": (str,),
+    "command": (str,),
+    "seed": (int,),
+    "steps": (int,),
+    "wall_time_s": (float, int),
+    "created": (str,),
+}
+
+
 @dataclass(frozen=True)
 class CheckpointInfo:
     path: Path
@@ -132,17 +142,21 @@ def _read(path: Path) -> tuple[bytes, dict[str, Any]]:
     if not isinstance(header, dict):
         raise CheckpointError(path, "header", "not a JSON object, not a safetensors file")
     data_len = len(blob) - 8 - header_len
+    spans = []
     for name, entry in header.items():
         if name == "__metadata__":
             continue
         try:
             start, end = entry["data_offsets"]
+            if not all(type(x) is int for x in (start, end)) or not 0 <= start <= end:
+                raise ValueError("data_offsets must be two integers 0 <= start <= end")
             count = 1
             for s in entry["shape"]:
                 count *= int(s)
             expected = count * ITEM_SIZE[entry["dtype"]]
         except (KeyError, TypeError, ValueError) as exc:
             raise CheckpointError(path, f"tensor '{name}'", f"malformed header entry {entry!r}") from exc
+        spans.append((start, end, name))
         if end > data_len:
             raise CheckpointError(
                 path, f"tensor '{name}'", f"file truncated: its data ends at byte {end} of {data_len} stored"
@@ -151,6 +165,16 @@ def _read(path: Path) -> tuple[bytes, dict[str, Any]]:
             raise CheckpointError(
                 path, f"tensor '{name}'", f"spans {end - start} bytes, its shape needs {expected}"
             )
+    # safetensors stores the tensors back to back: a gap or an overlap means the header was altered.
+    reached = 0
+    for start, end, name in sorted(spans):
+        if start != reached:
+            raise CheckpointError(
+                path, f"tensor '{name}'", f"data starts at byte {start}, the tensors before end at {reached}"
+            )
+        reached = end
+    if reached != data_len:
+        raise CheckpointError(path, "header", f"the tensors end at byte {reached} of {data_len} stored")
     return blob, header
 
 
@@ -198,6 +222,11 @@ def read_info(path: str | Path, radar: bool | None = None) -> tuple[bytes, dict[
         provenance = Provenance(**prov_data)
     except TypeError as exc:
         raise CheckpointError(path, "provenance", f"does not hold the provenance fields ({exc})") from exc
+    for field, kinds in PROVENANCE_TYPES.items():
+        value = getattr(provenance, field)
+        if type(value) not in kinds:
+            allowed = " or ".join(kind.__name__ for kind in kinds)
+            raise CheckpointError(path, f"provenance.{field}", f"is {value!r}, allowed: {allowed}")
     anchors = _json(path, header, "anchors")
     if not isinstance(anchors, dict) or "source" not in anchors:
         raise CheckpointError(path, "anchors", "does not name the anchor tables and their source")

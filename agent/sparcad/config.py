@@ -142,11 +142,19 @@ class ModelConfig:
             "forecast_steps forecast_modes plan_steps plan_modes"
         ).split()
         for name in positive:
-            if not isinstance(getattr(self, name), int) or getattr(self, name) <= 0:
+            if type(getattr(self, name)) is not int or getattr(self, name) <= 0:
                 self._fail(name, "must be a positive integer")
-        for name in ("radar_voxel", "radar_det_range", "radar_map_range", "max_depth", "perception_range"):
+        for name in ("radar_blocks", "det_learned_keypoints"):
+            if type(getattr(self, name)) is not int or getattr(self, name) < 0:
+                self._fail(name, "must be a non-negative integer")
+        for name in (
+            "radar_voxel radar_det_range radar_map_range max_depth perception_range max_time_gap"
+        ).split():
             if not getattr(self, name) > 0:
                 self._fail(name, "must be positive")
+        for name in ("confidence_decay", "score_threshold"):
+            if not 0.0 <= getattr(self, name) <= 1.0:
+                self._fail(name, "allowed: 0 to 1")
         if len(self.image_size) != 2 or any(not isinstance(s, int) or s < 32 for s in self.image_size):
             self._fail("image_size", "must be (height, width), integers of at least 32 pixels")
         if self.embed_dims % self.num_heads or self.embed_dims % self.weight_groups:
@@ -161,8 +169,10 @@ class ModelConfig:
             self._fail("num_map_temporal", "must be smaller than num_map_anchors")
         if self.map_points < 2:
             self._fail("map_points", "a polyline needs at least 2 points")
-        if self.motion_agents > self.num_det_anchors or self.motion_map > self.num_map_anchors:
-            self._fail("motion_agents", "motion_agents / motion_map must not exceed the anchor counts")
+        if self.motion_agents > self.num_det_anchors:
+            self._fail("motion_agents", f"must not exceed num_det_anchors ({self.num_det_anchors})")
+        if self.motion_map > self.num_map_anchors:
+            self._fail("motion_map", f"must not exceed num_map_anchors ({self.num_map_anchors})")
         if self.num_commands != 3:
             self._fail("num_commands", "the planner has exactly 3 commands (right, left, straight)")
         if not self.radar_orders or any(o not in SERIAL_ORDERS for o in self.radar_orders):

@@ -166,9 +166,11 @@ class SequenceRef:
 
 
 class SequenceSampler:
-    """Draws sequence starts: every tick that can start a sequence of `span` ticks, with weight
-    `standing_weight` where `standing` marks it, `braking_weight` where `braking` marks it and 1
-    elsewhere. `standing[e]` and `braking[e]` are (T_e,) bool; `braking=None`: no tick brakes."""
+    """Draws sequence starts: every tick t of an episode of T ticks with t + span < T (the sequence's
+    `span` ticks and at least one more lie in the episode; the shipped checkpoints were trained with this
+    rule, so it stays), with weight `standing_weight` where `standing` marks it, `braking_weight` where
+    `braking` marks it and 1 elsewhere. `standing[e]` and `braking[e]` are (T_e,) bool; `braking=None`:
+    no tick brakes."""
 
     def __init__(
         self,

@@ -149,6 +149,7 @@ class SparseHead(nn.Module, ABC):
         memory_embed = None if memory is None else self.encoder(memory.anchor)
         embed = self.encoder(anchor)
         anchors, logits = [], []
+        merged = False  # whether the queue's seeds now lead the instances, as the cache assumes
         for index, (ops, modules) in enumerate(zip(self.layer_ops, self.layers, strict=True)):
             for op, module in zip(ops, modules, strict=True):
                 if op == "radar":
@@ -170,6 +171,7 @@ class SparseHead(nn.Module, ABC):
                     logits.append(layer_logits)
                     if index == 0 and memory is not None and len(self.layer_ops) > 1:
                         feat, anchor = self.bank.merge(feat, anchor, layer_logits, memory)
+                        merged = True
                     embed = self.encoder(anchor)
-        self.bank.cache(feat, anchor, logits[-1], memory)
+        self.bank.cache(feat, anchor, logits[-1], memory if merged else None)
         return HeadOutput(feat=feat, embed=embed, anchors=anchors, logits=logits)

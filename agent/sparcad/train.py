@@ -255,21 +255,28 @@ def load_state(
         raise
     except Exception as exc:  # OSError, a bad header's JSON, or safetensors' own error type
         raise TrainError(f"{path}: not a readable training state ({exc})") from None
-    model.load_state_dict({k[len("model.") :]: v for k, v in tensors.items() if k.startswith("model.")})
-    steps = json.loads(meta["optim_steps"])
-    optimizer = optimizer_for(int(meta["step"]))
-    opt = optimizer.state_dict()
-    opt["state"] = {
-        int(i): {
-            "step": torch.tensor(s),
-            "exp_avg": tensors[f"optim.{i}.exp_avg"],
-            "exp_avg_sq": tensors[f"optim.{i}.exp_avg_sq"],
+    try:
+        model.load_state_dict({k[len("model.") :]: v for k, v in tensors.items() if k.startswith("model.")})
+        step, elapsed_s = int(meta["step"]), float(meta["elapsed_s"])
+        steps = json.loads(meta["optim_steps"])
+        optimizer = optimizer_for(step)
+        opt = optimizer.state_dict()
+        opt["state"] = {
+            int(i): {
+                "step": torch.tensor(s),
+                "exp_avg": tensors[f"optim.{i}.exp_avg"],
+                "exp_avg_sq": tensors[f"optim.{i}.exp_avg_sq"],
+            }
+            for i, s in steps.items()
         }
-        for i, s in steps.items()
-    }
-    optimizer.load_state_dict(opt)
-    torch.set_rng_state(tensors["rng.torch"])
-    return RunState(int(meta["step"]), float(meta["elapsed_s"]), model, optimizer)
+        optimizer.load_state_dict(opt)
+        torch.set_rng_state(tensors["rng.torch"])
+    except KeyError as exc:
+        raise TrainError(f"{path}: training state lacks {exc}") from None
+    except (RuntimeError, ValueError, TypeError, AttributeError) as exc:
+        problem = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        raise TrainError(f"{path}: training state does not fit this run ({problem})") from None
+    return RunState(step, elapsed_s, model, optimizer)
 
 
 def _append_jsonl(path: Path, row: dict[str, Any]) -> None:
@@ -293,10 +300,20 @@ def _truncate_jsonl(path: Path, step: int) -> None:
     atomic_write_text(path, "".join(row + "\n" for row in rows))
 
 
-def _anchors(run: Path, train_files: list[Path], model_cfg: ModelConfig, cfg: TrainConfig):
+def _anchors(run: Path, train_files: list[Path], model_cfg: ModelConfig, cfg: TrainConfig, resume: bool):
+    """The run's anchor tables: on resume the ones it computed, otherwise k-means afresh (so a fresh run
+    never inherits tables that an interrupted run of other settings left in the folder)."""
     path = run / "anchors.safetensors"
-    if path.exists():
-        return load_anchors(path)
+    if resume and path.exists():
+        try:
+            tables = load_anchors(path)
+        except ValueError as exc:
+            raise TrainError(str(exc)) from None
+        try:
+            tables.check(model_cfg)
+        except ValueError as exc:
+            raise TrainError(f"anchor tables {path}: {exc}") from None
+        return tables
     from agent.data import EpisodeLog
 
     logger.info("k-means anchors over every %d-th tick of %d episodes", cfg.anchor_stride, len(train_files))
@@ -328,7 +345,7 @@ def train(
     run.mkdir(parents=True, exist_ok=True)
     model_cfg = cfg.model_config()
     train_files, val_files = split_episodes(episode_files(Path(cfg.data)), cfg.validation_fraction)
-    anchors = _anchors(run, train_files, model_cfg, cfg)
+    anchors = _anchors(run, train_files, model_cfg, cfg, resume)
     torch.manual_seed(cfg.seed)
     model = SparcAdModel(model_cfg, anchors)
 

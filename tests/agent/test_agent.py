@@ -46,14 +46,18 @@ def test_rig_matches_the_config(checkpoints):
     assert SparcAdAgent(checkpoints[False]).rig().radars == ()
 
 
-def test_untrained_agent_is_the_small_config():
+def test_untrained_agent_is_the_small_config_seeded_apart_from_the_caller():
+    torch.manual_seed(123)
+    callers_next = torch.rand(1)
+    torch.manual_seed(123)
     agent = SparcAdAgent(None, radar=False)
+    assert torch.rand(1).equal(callers_next)  # the caller's random stream is left where it was
     assert agent.config.name == "small" and agent.image_size == (128, 352) and not agent.radar
-    assert (
-        SparcAdAgent(None, radar=False)
-        .model.state_dict()["det_head.bank.anchor"]
-        .equal(agent.model.state_dict()["det_head.bank.anchor"])
-    )
+    other = SparcAdAgent(None, radar=False)
+    assert all(a.equal(b) for a, b in zip(agent.model.parameters(), other.model.parameters(), strict=True))
+    torch.manual_seed(1)
+    reseeded = SparcAdModel(agent.config)  # so the weights compared above are drawn, not constants
+    assert not all(a.equal(b) for a, b in zip(agent.model.parameters(), reseeded.parameters(), strict=True))
 
 
 def test_act_plans_and_keeps_temporal_state_per_route(checkpoints):

@@ -154,6 +154,45 @@ def test_wrong_format_version_and_format(saved, tmp_path):
     assert "format: is 'other'" in _error(_rewrite_metadata(path, tmp_path / "f.safetensors", format="other"))
 
 
+def _rewrite_entry(path, out, name, **changes):
+    header, data = _header(path)
+    header[name] = {**header[name], **changes}
+    text = json.dumps(header).encode()
+    out.write_bytes(struct.pack("<Q", len(text)) + text + data)
+    return out
+
+
+def test_altered_data_offsets(saved, tmp_path):
+    # The checksum covers the tensor bytes only, so an altered header must be caught on its own.
+    _, path = saved
+    header, data = _header(path)
+    spans = sorted((entry["data_offsets"], name) for name, entry in header.items() if name != "__metadata__")
+    (_, first_end), first = spans[0]
+    (second_start, second_end), second = spans[1]
+    shifted = _rewrite_entry(
+        path, tmp_path / "overlap.safetensors", second, data_offsets=[second_start - 4, second_end - 4]
+    )
+    assert f"tensor '{second}': data starts at byte {second_start - 4}" in _error(shifted)
+    assert f"the tensors before end at {first_end}" in _error(shifted)
+    text = _rewrite_entry(path, tmp_path / "text.safetensors", first, data_offsets=["0", str(first_end)])
+    assert f"tensor '{first}': malformed header entry" in _error(text)
+    backwards = _rewrite_entry(path, tmp_path / "back.safetensors", first, data_offsets=[first_end, 0])
+    assert f"tensor '{first}': malformed header entry" in _error(backwards)
+
+
+def test_provenance_of_the_wrong_type(saved, tmp_path):
+    _, path = saved
+    provenance = json.loads(_header(path)[0]["__metadata__"]["provenance"])
+    bad = _rewrite_metadata(
+        path, tmp_path / "steps.safetensors", provenance=json.dumps({**provenance, "steps": "many"})
+    )
+    assert "provenance.steps: is 'many', allowed: int" in _error(bad)
+    bad = _rewrite_metadata(
+        path, tmp_path / "seed.safetensors", provenance=json.dumps({**provenance, "seed": True})
+    )
+    assert "provenance.seed: is True, allowed: int" in _error(bad)
+
+
 def test_corrupted_tensor_data(saved, tmp_path):
     _, path = saved
     blob = bytearray(path.read_bytes())

@@ -59,6 +59,14 @@ def test_a_header_from_before_the_lead_head_reads_as_without_it():
         ({"det_ops": (("radar", "ffn"),) * 3}, "det_ops"),
         ({"radar_orders": ("peano",)}, "radar_orders"),
         ({"image_size": (16, 64)}, "image_size"),
+        ({"radar_blocks": -3}, "radar_blocks"),
+        ({"det_learned_keypoints": -2}, "det_learned_keypoints"),
+        ({"num_heads": True}, "num_heads"),
+        ({"confidence_decay": 1.5}, "confidence_decay"),
+        ({"score_threshold": -0.1}, "score_threshold"),
+        ({"max_time_gap": 0.0}, "max_time_gap"),
+        ({"motion_agents": 500}, "motion_agents"),
+        ({"motion_map": 31}, "motion_map"),
     ],
 )
 def test_bad_configs_name_the_field(change, field):

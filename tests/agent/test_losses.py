@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import pytest
 import torch
 from sparcad_helpers import synthetic_targets
 
@@ -64,3 +65,9 @@ def test_depth_loss_uses_the_nearest_surface_per_cell(cfg):
     pred[0][0, 0, 1] = 10.0
     pred[0][0, 1, 0] = 99.0  # no ground truth there: ignored
     assert depth_loss(pred, gt, cfg).item() == 0.0
+    gt[..., 4:, 4:] = 20.0  # a second cell with ground truth, 16 m beyond the prediction of 4
+    pred[0][0, 0, 0] = 1.0  # 3 m short of the nearest surface, 4
+    weight = cfg.loss_weights.depth
+    assert depth_loss(pred, gt, cfg).item() == pytest.approx(weight * (3.0 + 16.0) / 2)
+    gt[..., 4:, 4:] = cfg.max_depth + 1.0  # beyond the depth range: not a label
+    assert depth_loss(pred, gt, cfg).item() == pytest.approx(weight * 3.0)

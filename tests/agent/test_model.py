@@ -12,7 +12,7 @@ from torch.nn import functional as F
 
 from agent.sparcad import backbone
 from agent.sparcad.backbone import FPN, DepthHead, ResNet, add_upsampled
-from agent.sparcad.config import EGO_RADAR_LAYER, paper, small
+from agent.sparcad.config import EGO_RADAR_LAYER, _layers, paper, small
 from agent.sparcad.det_head import DetectionHead, decode_boxes, encode_boxes, warp_boxes
 from agent.sparcad.fusion import FrustumFusion
 from agent.sparcad.inputs import COMMAND_INDEX, ego_motion, observation_to_inputs, without_radar
@@ -269,6 +269,29 @@ def test_queue_keeps_three_frames():
     assert len(model.motion_head.queue.frames) == cfg.queue_length
 
 
+@pytest.mark.parametrize("layers", [1, 2])
+def test_the_queue_carries_seed_confidences_only_where_the_seeds_were_merged(layers):
+    """The cache raises the first num_temporal instances' confidence to their seeds' decayed one because
+    the merge put the seeds there; a one-layer decoder does not merge, so nothing is carried."""
+    cfg = dataclasses.replace(
+        tiny_config(True), det_ops=_layers(layers), map_ops=_layers(layers), confidence_decay=1.0
+    )
+    torch.manual_seed(0)
+    model = SparcAdModel(cfg).eval()
+    first = synthetic_inputs(cfg)
+    second = dataclasses.replace(first, continues=torch.tensor([True]), dt=torch.tensor([0.1]))
+    with torch.no_grad():
+        model(first)
+        seed = model.det_head.bank.queue.frames[-1].confidence
+        logits = model(second).det.logits[-1]
+    current = logits.sigmoid().amax(dim=-1)
+    k = cfg.num_det_temporal
+    if layers > 1:  # seeds lead: with decay 1 each keeps at least its last confidence
+        current = torch.cat([torch.maximum(current[:, :k], seed), current[:, k:]], dim=1)
+    expected = current.topk(k, dim=1).values
+    torch.testing.assert_close(model.det_head.bank.queue.frames[-1].confidence, expected, rtol=0, atol=0)
+
+
 def test_box_warp_follows_ego_motion_and_velocity():
     box = torch.tensor(
         encode_boxes(
@@ -355,8 +378,9 @@ def test_rescoring_demotes_plans_that_hit_a_confident_agent():
 def test_decode_without_rescoring_takes_the_planners_best_mode():
     """decode(rescore=False) chooses by the plan classifier alone; with the rescoring the choice follows
     rescore_plans. The classifier's favourite mode is made to drive into the first motion agent, which
-    stands still and counts as confident (threshold below 0); the other modes run far from every agent."""
-    cfg = dataclasses.replace(tiny_config(True), score_threshold=-1.0)
+    stands still and counts as confident (threshold 0, below every sigmoid score); the other modes run far
+    from every agent."""
+    cfg = dataclasses.replace(tiny_config(True), score_threshold=0.0)
     torch.manual_seed(0)
     model = SparcAdModel(cfg).eval()
     inputs = synthetic_inputs(cfg, batch=1)

@@ -13,10 +13,12 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from safetensors import safe_open
+from safetensors.torch import save_file
 from sparcad_helpers import tiny_config
 
 from agent.data import EpisodeLog
 from agent.sparcad import config as config_module
+from agent.sparcad.anchors import default_anchors, load_anchors, save_anchors
 from agent.sparcad.checkpoint import load_checkpoint
 from agent.sparcad.dataset import (
     PLAN_TICKS,
@@ -213,6 +215,33 @@ def test_runs_refuse_to_overwrite_or_resume_with_other_settings(tiny_data, tiny_
         train(_settings(tiny_data), tmp_path / "empty", resume=True)
 
 
+def test_a_damaged_state_or_leftover_anchors_give_one_line_errors(tiny_data, tiny_registered, tmp_path):
+    run = tmp_path / "run"
+    train(_settings(tiny_data), run, stop_at_step=2)
+    state = run / "state.safetensors"
+    with safe_open(str(state), framework="pt") as f:
+        meta, tensors = f.metadata(), {k: f.get_tensor(k) for k in f.keys() if k != "rng.torch"}
+    damaged = tmp_path / "damaged"
+    damaged.mkdir()
+    (damaged / "anchors.safetensors").write_bytes((run / "anchors.safetensors").read_bytes())
+    save_file(tensors, str(damaged / "state.safetensors"), metadata=meta)
+    with pytest.raises(TrainError, match="training state lacks 'rng.torch'"):
+        train(_settings(tiny_data), damaged, resume=True)
+    # Tables of another config left in the folder: a resumed run refuses them, naming the file ...
+    save_anchors(default_anchors(config_module.small()), run / "anchors.safetensors")
+    with pytest.raises(TrainError, match=r"anchors.safetensors: anchor table 'det' has shape \(200, 11\)"):
+        train(_settings(tiny_data), run, resume=True)
+    # ... and a fresh run computes its own in their place.
+    fresh = tmp_path / "fresh"
+    fresh.mkdir()
+    save_anchors(default_anchors(config_module.small()), fresh / "anchors.safetensors")
+    train(_settings(tiny_data), fresh, stop_at_step=2)
+    load_anchors(fresh / "anchors.safetensors").check(tiny_config(True))
+    (fresh / "anchors.safetensors").write_bytes(b"not tables")
+    with pytest.raises(TrainError, match="anchor tables .*anchors.safetensors: not a readable safetensors"):
+        train(_settings(tiny_data), fresh, resume=True)
+
+
 def test_bad_settings_are_one_line_errors(tmp_path, capsys):
     with pytest.raises(TrainError, match="--stage1-steps is 3: must be a non-negative multiple of"):
         TrainConfig(data="x", stage1_steps=3, sequence_length=2)
@@ -271,15 +300,15 @@ def test_relative_poses_compose_to_identity(a, b):
 )
 def test_sequences_fit_their_episode_and_depend_only_on_seed_and_number(standing, span, weight, number):
     standing = [np.array(s, dtype=bool) for s in standing]
-    starts = [s[: max(len(s) - span, 0)] for s in standing]
-    if sum(len(s) for s in starts) == 0 or (weight == 0.0 and all(s.all() for s in starts)):
+    starts = [(e, t) for e, s in enumerate(standing) for t in range(len(s)) if t + span < len(s)]
+    if not starts or (weight == 0.0 and all(standing[e][t] for e, t in starts)):
         with pytest.raises(DataError):
             SequenceSampler(standing, span, weight)
         return
     sampler = SequenceSampler(standing, span, weight)
     ref = sampler.ref(3, number)
     assert ref == SequenceSampler(standing, span, weight).ref(3, number)
-    assert 0 <= ref.start and ref.start + span <= len(standing[ref.episode])
+    assert (ref.episode, ref.start) in starts
     if weight == 0.0:
         assert not standing[ref.episode][ref.start]
 
