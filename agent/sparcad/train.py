@@ -255,28 +255,59 @@ def load_state(
         raise
     except Exception as exc:  # OSError, a bad header's JSON, or safetensors' own error type
         raise TrainError(f"{path}: not a readable training state ({exc})") from None
+    weights = {k[len("model.") :]: v for k, v in tensors.items() if k.startswith("model.")}
+    _check_shapes(path, "model.", weights, model.state_dict())
+    model.load_state_dict(weights)
     try:
-        model.load_state_dict({k[len("model.") :]: v for k, v in tensors.items() if k.startswith("model.")})
         step, elapsed_s = int(meta["step"]), float(meta["elapsed_s"])
-        steps = json.loads(meta["optim_steps"])
-        optimizer = optimizer_for(step)
-        opt = optimizer.state_dict()
-        opt["state"] = {
-            int(i): {
-                "step": torch.tensor(s),
-                "exp_avg": tensors[f"optim.{i}.exp_avg"],
-                "exp_avg_sq": tensors[f"optim.{i}.exp_avg_sq"],
-            }
-            for i, s in steps.items()
-        }
-        optimizer.load_state_dict(opt)
-        torch.set_rng_state(tensors["rng.torch"])
+        steps = {int(i): float(s) for i, s in json.loads(meta["optim_steps"]).items()}
     except KeyError as exc:
-        raise TrainError(f"{path}: training state lacks {exc}") from None
-    except (RuntimeError, ValueError, TypeError, AttributeError) as exc:
-        problem = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
-        raise TrainError(f"{path}: training state does not fit this run ({problem})") from None
+        raise TrainError(f"{path}: training state lacks the metadata {exc}") from None
+    except (ValueError, TypeError, AttributeError) as exc:
+        raise TrainError(f"{path}: metadata step, elapsed_s or optim_steps is not a number ({exc})") from None
+    optimizer = optimizer_for(step)
+    params = [p for group in optimizer.param_groups for p in group["params"]]
+    if any(not 0 <= i < len(params) for i in steps):
+        raise TrainError(f"{path}: optim_steps names parameters beyond this run's {len(params)}")
+    moments = {
+        f"{i}.{kind}": tensors.get(f"optim.{i}.{kind}") for i in steps for kind in ("exp_avg", "exp_avg_sq")
+    }
+    _check_shapes(
+        path,
+        "optim.",
+        {k: v for k, v in moments.items() if v is not None},
+        {k: params[int(k.split(".")[0])] for k in moments},
+    )
+    opt = optimizer.state_dict()
+    opt["state"] = {
+        i: {
+            "step": torch.tensor(s),
+            "exp_avg": moments[f"{i}.exp_avg"],
+            "exp_avg_sq": moments[f"{i}.exp_avg_sq"],
+        }
+        for i, s in steps.items()
+    }
+    optimizer.load_state_dict(opt)
+    if "rng.torch" not in tensors:
+        raise TrainError(f"{path}: tensor 'rng.torch' missing (the random state to resume from)")
+    torch.set_rng_state(tensors["rng.torch"])
     return RunState(step, elapsed_s, model, optimizer)
+
+
+def _check_shapes(
+    path: Path, prefix: str, stored: dict[str, torch.Tensor], expected: dict[str, torch.Tensor]
+) -> None:
+    """TrainError naming the first tensor of a saved state that is missing, extra or of the wrong shape."""
+    for name in sorted(set(stored) | set(expected)):
+        if name not in stored:
+            raise TrainError(f"{path}: tensor '{prefix}{name}' missing; this run's model needs it")
+        if name not in expected:
+            raise TrainError(f"{path}: tensor '{prefix}{name}' is not part of this run's model")
+        if stored[name].shape != expected[name].shape:
+            raise TrainError(
+                f"{path}: tensor '{prefix}{name}' has shape {list(stored[name].shape)}, "
+                f"this run's model needs {list(expected[name].shape)}"
+            )
 
 
 def _append_jsonl(path: Path, row: dict[str, Any]) -> None:

@@ -178,6 +178,9 @@ def test_altered_data_offsets(saved, tmp_path):
     assert f"tensor '{first}': malformed header entry" in _error(text)
     backwards = _rewrite_entry(path, tmp_path / "back.safetensors", first, data_offsets=[first_end, 0])
     assert f"tensor '{first}': malformed header entry" in _error(backwards)
+    trailing = tmp_path / "trailing.safetensors"
+    trailing.write_bytes(path.read_bytes() + bytes(8))
+    assert f"header: the tensors end at byte {len(data)} of {len(data) + 8} stored" in _error(trailing)
 
 
 def test_provenance_of_the_wrong_type(saved, tmp_path):

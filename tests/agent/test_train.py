@@ -225,7 +225,20 @@ def test_a_damaged_state_or_leftover_anchors_give_one_line_errors(tiny_data, tin
     damaged.mkdir()
     (damaged / "anchors.safetensors").write_bytes((run / "anchors.safetensors").read_bytes())
     save_file(tensors, str(damaged / "state.safetensors"), metadata=meta)
-    with pytest.raises(TrainError, match="training state lacks 'rng.torch'"):
+    with pytest.raises(TrainError, match="tensor 'rng.torch' missing"):
+        train(_settings(tiny_data), damaged, resume=True)
+    name = next(k for k in tensors if k.startswith("model."))
+    without = {k: v for k, v in tensors.items() if k != name}
+    save_file(without, str(damaged / "state.safetensors"), metadata=meta)
+    with pytest.raises(TrainError, match=f"tensor '{name}' missing; this run's model needs it"):
+        train(_settings(tiny_data), damaged, resume=True)
+    moment = next(k for k in tensors if k.startswith("optim.") and k.endswith(".exp_avg"))
+    reshaped = {**tensors, moment: tensors[moment].flatten()[:1]}
+    save_file(reshaped, str(damaged / "state.safetensors"), metadata=meta)
+    with pytest.raises(TrainError, match=f"tensor '{moment}' has shape \\[1\\]"):
+        train(_settings(tiny_data), damaged, resume=True)
+    save_file(tensors, str(damaged / "state.safetensors"), metadata={**meta, "step": "two"})
+    with pytest.raises(TrainError, match="metadata step, elapsed_s or optim_steps is not a number"):
         train(_settings(tiny_data), damaged, resume=True)
     # Tables of another config left in the folder: a resumed run refuses them, naming the file ...
     save_anchors(default_anchors(config_module.small()), run / "anchors.safetensors")
