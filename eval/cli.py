@@ -209,23 +209,34 @@ def _executor_options(parser: argparse.ArgumentParser, workers: int | None, work
 
 
 def cmd_collect(args: argparse.Namespace) -> int:
-    from eval.collect import collect
+    from eval.collect import CollectError, collect
 
     if args.suite != "train":
         raise UsageError(f"--suite {args.suite}: collection uses the randomised 'train' suite only")
     if args.episodes < 1:
         raise UsageError("--episodes must be at least 1")
     _check_seed(args.seed)
-    manifest = collect(
-        Path(args.out),
-        args.episodes,
-        seed=args.seed,
-        workers=args.workers,
-        perturb=not args.no_perturb,
-        progress=_episode_progress,
-    )
+    try:
+        manifest = collect(
+            Path(args.out),
+            args.episodes,
+            seed=args.seed,
+            workers=args.workers,
+            perturb=not args.no_perturb,
+            progress=_episode_progress,
+        )
+    except CollectError as error:
+        raise UsageError(str(error)) from error
     ticks = sum(e["ticks"] for e in manifest["episodes"])
     print(f"{len(manifest['episodes'])} episodes, {ticks} agent ticks in {args.out}")
+    failed = args.episodes - len(manifest["episodes"])
+    if failed:
+        print(
+            f"sparc-sim: error: {failed} of {args.episodes} episodes failed (logged above); "
+            "the same command again retries them",
+            file=sys.stderr,
+        )
+        return 1
     return 0
 
 

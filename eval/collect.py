@@ -77,6 +77,10 @@ class _Perturber:
         return Control(steer=control.steer + self.steer, throttle=throttle, brake=brake)
 
 
+class CollectError(ValueError):
+    """A data folder that holds another collection's episodes; the message is one line."""
+
+
 def collect_episode(
     spec: ScenarioSpec, path: Path, perturbation: Perturbation | None = Perturbation()
 ) -> dict[str, Any]:
@@ -104,9 +108,8 @@ def collect_episode(
     expert.reset(RouteInfo(route_id, scene.route.waypoints, spec.seed, scene.route, scene.map))
     observer = ObservationBuilder(expert, scene, sensor_seed)
     perturber = _Perturber(np.random.default_rng(perturb_seed), perturbation)
-    recorder = EpisodeRecorder(
-        spec.route_id, {"spec": spec.model_dump(mode="json")}, scene.map, scene.weather, scene.route.waypoints
-    )
+    info = {"spec": spec.model_dump(mode="json"), "perturb": perturbation is not None}
+    recorder = EpisodeRecorder(spec.route_id, info, scene.map, scene.weather, scene.route.waypoints)
     loop = ClosedLoop(scene, on_tick)
     try:
         world = loop.reset()
@@ -149,8 +152,10 @@ def collect(
     perturb: bool = True,
     progress: Any = None,
 ) -> dict[str, Any]:
-    """Collect `episodes` variants into `out/episodes/*.npz`; existing complete episodes are kept
-    (resumable). Writes `out/manifest.json` and returns it."""
+    """Collect `episodes` variants into `out/episodes/*.npz`; existing complete episodes of the same
+    collection (the same variant, so the same seed, and the same perturbation setting) are kept
+    (resumable); one of another collection raises CollectError. Writes `out/manifest.json` and returns it.
+    """
     out = Path(out)
     (out / "episodes").mkdir(parents=True, exist_ok=True)
     specs = episode_specs(episodes, seed)
@@ -159,10 +164,12 @@ def collect(
         path = out / "episodes" / f"{spec.route_id}.npz"
         if path.exists():
             try:
-                EpisodeLog.load(path)
-                continue
+                log = EpisodeLog.load(path)
             except ValueError as error:
                 logger.warning("%s; collecting it again", error)
+            else:
+                _check_same_collection(path, log.info, spec, seed, perturb)
+                continue
         todo.append((spec, path, perturb))
     results: Iterable = _run(todo, workers)
     if progress is not None:
@@ -173,21 +180,43 @@ def collect(
     manifest = {"format": "sparc-sim-dataset-1", "seed": seed, "episodes": []}
     for spec in specs:
         path = out / "episodes" / f"{spec.route_id}.npz"
-        if path.exists():
+        try:
             log = EpisodeLog.load(path)
-            outcome = log.info["outcome"]
-            manifest["episodes"].append(
-                {
-                    "id": spec.route_id,
-                    "type": spec.type,
-                    "status": outcome["status"],
-                    "score": outcome["score"],
-                    "ticks": len(log),
-                    "simulation_ticks": outcome["ticks"],
-                }
-            )
+        except (OSError, ValueError):  # not collected, or a failed episode's damaged leftover
+            continue
+        outcome = log.info["outcome"]
+        manifest["episodes"].append(
+            {
+                "id": spec.route_id,
+                "type": spec.type,
+                "status": outcome["status"],
+                "score": outcome["score"],
+                "ticks": len(log),
+                "simulation_ticks": outcome["ticks"],
+            }
+        )
     atomic_write_text(out / MANIFEST, json.dumps(manifest, indent=1, sort_keys=True))
     return manifest
+
+
+def _check_same_collection(
+    path: Path, info: dict[str, Any], spec: ScenarioSpec, seed: int, perturb: bool
+) -> None:
+    """CollectError unless the kept episode at `path` is the variant this collection would drive."""
+    wanted = spec.model_dump(mode="json")
+    kept = info.get("spec", {})
+    for field in sorted(set(wanted) | set(kept)):
+        if kept.get(field) != wanted.get(field):
+            raise CollectError(
+                f"{path}: spec field '{field}' is {kept.get(field)!r}, this collection (--seed {seed}) "
+                f"drives {wanted.get(field)!r}; collect into another --out"
+            )
+    # Episodes collected before the setting was recorded carry no "perturb".
+    if info.get("perturb", perturb) != perturb:
+        raise CollectError(
+            f"{path}: collected with perturbation {'on' if info['perturb'] else 'off (--no-perturb)'}, this "
+            "collection has it the other way; collect into another --out"
+        )
 
 
 def _run(todo: list, workers: int) -> Iterable:

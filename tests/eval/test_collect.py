@@ -5,7 +5,7 @@ import pytest
 
 from agent.data import EpisodeLog
 from eval.cli import main
-from eval.collect import collect, collect_episode
+from eval.collect import CollectError, collect, collect_episode
 from scenarios.library import build
 from scenarios.randomize import TRAIN_SEED_BASE, random_variant
 
@@ -51,6 +51,19 @@ def test_collection_is_deterministic_and_resumes(tmp_path):
         # The manifest counts agent ticks (log rows at 10 Hz), not the 20 Hz simulation ticks.
         assert manifest["episodes"][k]["ticks"] == len(lb)
         assert manifest["episodes"][k]["simulation_ticks"] == lb.info["outcome"]["ticks"]
+
+
+def test_resuming_into_another_collection_s_folder_is_refused(tmp_path, capsys):
+    collect(tmp_path, 1)
+    path = tmp_path / "episodes" / f"{random_variant(0).route_id}.npz"
+    with pytest.raises(CollectError, match=r"spec field '\w+' is .*this collection \(--seed 5\)"):
+        collect(tmp_path, 1, seed=5)
+    with pytest.raises(CollectError, match="collected with perturbation on"):
+        collect(tmp_path, 1, perturb=False)
+    code = main(["collect", "--episodes", "1", "--no-perturb", "--out", str(tmp_path)])
+    err = capsys.readouterr().err.strip()
+    assert code == 2 and len(err.splitlines()) == 1 and str(path) in err
+    assert collect(tmp_path, 1)["episodes"][0]["id"] == random_variant(0).route_id  # the same one resumes
 
 
 def test_corrupt_episode_is_named(tmp_path):
