@@ -48,6 +48,7 @@ from bench.results import (  # noqa: E402
 )
 from eval.cli import resolve_suite  # noqa: E402
 from eval.paired import PairedDifference, TooFewRoutes, paired_difference  # noqa: E402
+from eval.results import atomic_write_text  # noqa: E402
 
 RADAR, CAMERA = (next(a for a in AGENTS if a.agent == name) for name in ("sparcad", "camera-only"))
 WEATHER_SPLIT = (*WEATHER_GROUPS, "adverse")
@@ -232,8 +233,9 @@ def main(argv: list[str] | None = None) -> None:
         "replicates": replicates,
         "overall": overall,
     }
-    stem.with_suffix(".json").write_text(json.dumps(document, indent=1, sort_keys=True))
-    stem.with_suffix(".md").write_text(text)
+    # Not with_suffix: a name with a dot ('run.v2') would lose what follows it.
+    atomic_write_text(stem.parent / f"{stem.name}.json", json.dumps(document, indent=1, sort_keys=True))
+    atomic_write_text(stem.parent / f"{stem.name}.md", text)
     print(text)
 
 

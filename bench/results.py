@@ -32,7 +32,7 @@ sys.path.insert(0, str(ROOT))
 from agent.registry import make_agent  # noqa: E402
 from eval.cli import resolve_suite  # noqa: E402
 from eval.paired import TooFewRoutes, paired_difference  # noqa: E402
-from eval.results import load_metric_info, load_records  # noqa: E402
+from eval.results import atomic_write_text, load_metric_info, load_records  # noqa: E402
 from eval.runner import RouteJob, plan_meta  # noqa: E402
 from eval.scoring import summarize  # noqa: E402
 from scenarios.schema import SuiteSpec  # noqa: E402
@@ -112,12 +112,13 @@ def closed_loop_row(run_dir: Path, spec: SuiteSpec, weathers: dict[str, str]) ->
     jobs = [RouteJob(i, route, spec.seed, 0, run_dir, make_agent) for i, route in enumerate(spec.routes)]
     metas = [plan_meta(job) for job in jobs]
     records = load_records(run_dir, metas).records
-    infos = {m.route_id: load_metric_info(run_dir, m.save_name) for m in metas if m.route_id in weathers}
+    recorded = {r["route_id"] for r in records}
+    infos = {m.route_id: load_metric_info(run_dir, m.save_name) for m in metas if m.route_id in recorded}
     summary = summarize(metas, records, infos)
     by_group: dict[str, list[float]] = {g: [] for g in WEATHER_GROUPS}
     for route in summary.routes:
-        if route.driving_score is not None:
-            by_group[weathers[route.route_id]].append(route.driving_score)
+        # A planned route without a record scores 0, as in the driving score over all planned routes.
+        by_group[weathers[route.route_id]].append(route.driving_score or 0.0)
     adverse = [s for g in ("rain", "fog", "night") for s in by_group[g]]
     return {
         "DS": summary.driving_score,
@@ -282,7 +283,7 @@ def replace_block(readme: Path, block: str) -> None:
         raise SystemExit(f"{readme}: no {BEGIN} ... {END} block to replace")
     head, rest = text.split(BEGIN, 1)
     _, tail = rest.split(END, 1)
-    readme.write_text(f"{head}{BEGIN}\n{block}\n{END}{tail}")
+    atomic_write_text(readme, f"{head}{BEGIN}\n{block}\n{END}{tail}")
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -368,8 +369,8 @@ def main(argv: list[str] | None = None) -> None:
     command = "python bench/results.py " + " ".join(argv if argv is not None else sys.argv[1:])
     text = markdown(results, command)
     args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "results.json").write_text(json.dumps(results, indent=1, sort_keys=True))
-    (args.out / "results.md").write_text(text)
+    atomic_write_text(args.out / "results.json", json.dumps(results, indent=1, sort_keys=True))
+    atomic_write_text(args.out / "results.md", text)
     if args.readme is not None:
         replace_block(args.readme, text)
     print(text)

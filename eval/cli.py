@@ -29,7 +29,7 @@ class UsageError(ValueError):
 
 
 def resolve_suite(name: str) -> SuiteSpec:
-    """A shipped suite by name (dev10, smoke, base, train) or a suite / scenario file."""
+    """A shipped suite by name (dev10, smoke, base) or a suite / scenario file."""
     shipped = SUITES_DIR / f"{name}.toml"
     if shipped.exists():
         return load_suite(shipped)
@@ -147,7 +147,15 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     spec = resolve_sweep(args.file)
     agent = args.agent or spec.agent
     checkpoint = args.checkpoint if args.checkpoint is not None else spec.checkpoint
-    make_agent(agent, checkpoint)  # fail fast on a bad agent or checkpoint
+    try:
+        make_agent(agent, checkpoint)  # fail fast on a bad agent or checkpoint
+    except AgentError as error:
+        # Name the sweep file's field where the bad value came from the file, not the command line.
+        message = str(error)
+        for field, given in (("agent", args.agent), ("checkpoint", args.checkpoint)):
+            if given is None and message.startswith(f"--{field}"):
+                message = f"sweep {args.file}: field '{field}': " + message[len(field) + 2 :].lstrip(": ")
+        raise AgentError(message) from None
     executor = _executor(args)
     result = run_sweep(
         spec,

@@ -36,7 +36,15 @@ from pathlib import Path
 from typing import Any, Literal, get_args
 
 import numpy as np
-from pydantic import Field, PrivateAttr, ValidationError, ValidationInfo, field_validator, model_validator
+from pydantic import (
+    ConfigDict,
+    Field,
+    PrivateAttr,
+    ValidationError,
+    ValidationInfo,
+    field_validator,
+    model_validator,
+)
 
 from scenarios.schema import (
     BackendName,
@@ -80,6 +88,7 @@ NUMERIC_TARGETS: dict[str, type[_Strict]] = {"road": RoadSpec, "traffic": Traffi
 class Range(_Strict):
     """start, start + step, ... up to stop (included when it falls on a step)."""
 
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
     start: float
     stop: float
     step: float = Field(gt=0.0)
@@ -100,6 +109,7 @@ class Range(_Strict):
 class Distribution(_Strict):
     """uniform(low, high), or normal(mean, std) clipped to low..high when given."""
 
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
     kind: Literal["uniform", "normal"]
     low: float | None = None
     high: float | None = None
@@ -301,6 +311,12 @@ class SweepSpec(_Strict):
             rng = np.random.default_rng(np.random.SeedSequence([self.seed, zlib.crc32(self.name.encode())]))
             combos = [tuple(_draw(axis, rng) for axis in self.axes) for _ in range(self.samples or 0)]
             ids = [self._route_id(k, combo) for k, combo in enumerate(combos)]
+        repeated = sorted({i for i in ids if ids.count(i) > 1})
+        if repeated:
+            raise ValueError(
+                f"axes: two points would share the route id {repeated[0]!r} (a repeated level, or levels"
+                " that print alike at 6 significant digits); give distinct levels"
+            )
         base = self.base.model_dump()
         points = []
         for index, (route_id, combo) in enumerate(zip(ids, combos, strict=True)):

@@ -114,6 +114,14 @@ def test_random_sampling_is_seeded_and_in_range(tmp_path):
         ),
         (HEADER + "[[axes]]\nname = 'status'\ntarget = 'params.cut_speed'\nvalues = [3]\n", "is a column"),
         (HEADER + "base = { params = { decel = 3 } }\n" + GAP_AXIS, "base.params.decel: not a parameter of"),
+        (
+            HEADER + SPEED + "range = { start = nan, stop = 4, step = 1 }\n",
+            "range.start: Input should be a finite",
+        ),
+        (
+            HEADER + SPEED + "values = [3.0, 3.0000001]\n",
+            "two points would share the route id 't.cut_speed-3'",
+        ),
     ],
 )
 def test_a_malformed_sweep_file_gets_a_named_one_line_error(tmp_path, text, fragment):
@@ -136,6 +144,13 @@ def test_the_cli_reports_a_bad_sweep_file_in_one_line_and_exits_2(tmp_path, caps
     assert not (tmp_path / "run").exists()
     assert main(["sweep", "no_such_sweep", "--out", str(tmp_path / "run")]) == 2
     assert "shipped sweeps: cut_in, emergency_brake, overtake" in capsys.readouterr().err
+    nobody = write(tmp_path, HEADER + 'agent = "nobody"\n' + GAP_AXIS)
+    assert main(["sweep", str(nobody), "--out", str(tmp_path / "run")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert f"sweep {nobody}: field 'agent': nobody: unknown agent" in err and "\n" not in err
+    assert main(["sweep", str(nobody), "--agent", "nobody2", "--out", str(tmp_path / "run")]) == 2
+    assert "--agent nobody2: unknown agent" in capsys.readouterr().err  # the flag's value is the flag's fault
+    assert not (tmp_path / "run").exists()
 
 
 def test_ray_executor_without_ray_is_a_one_line_error(tmp_path, capsys, monkeypatch):
