@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import zlib
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -48,12 +48,14 @@ Key = tuple[str, str, int]
 
 @dataclass(frozen=True)
 class ScenarioType:
-    """params: name -> (low, high, default)."""
+    """params: name -> (low, high, default); road: road field -> (low, high) where the type's layout
+    needs narrower bounds than RoadSpec's (a cut-in queue needs a second lane)."""
 
     name: str
     builder: Callable[..., Scene]
     params: dict[str, tuple[float, float, float]]
     backend: str = "highway"
+    road: dict[str, tuple[float, float]] = field(default_factory=dict)
 
 
 # --------------------------------------------------------------------------------------------
@@ -712,6 +714,7 @@ SCENARIO_TYPES: dict[str, ScenarioType] = {
             "StaticCutIn",
             build_static_cut_in,
             {"trigger_distance": (6.0, 40.0, 22.0), "cut_speed": (2.0, 12.0, 6.0)},
+            road={"lanes": (2, 5)},  # the queue stands in the lane beside the ego's
         ),
         ScenarioType(
             "HighwayCutIn",
@@ -738,6 +741,7 @@ SCENARIO_TYPES: dict[str, ScenarioType] = {
                 "timeout": (30.0, 180.0, 120.0),
                 "oncoming_gap": (15.0, 300.0, 130.0),
             },
+            road={"lanes": (1, 1)},  # the hazard is placed for one lane each way
         ),
         ScenarioType(
             "ConstructionObstacleTwoWays",
@@ -747,6 +751,7 @@ SCENARIO_TYPES: dict[str, ScenarioType] = {
                 "timeout": (30.0, 180.0, 120.0),
                 "oncoming_gap": (15.0, 300.0, 130.0),
             },
+            road={"lanes": (1, 1)},  # the zone is placed for one lane each way
         ),
         ScenarioType(
             "ParkingExit",
@@ -763,7 +768,10 @@ SCENARIO_TYPES: dict[str, ScenarioType] = {
             build_yield_to_emergency,
             {"ev_speed": (12.0, 30.0, 22.0), "duration": (10.0, 60.0, 25.0)},
         ),
-        ScenarioType("SequentialLaneChange", build_sequential_lane_change, {}),
+        # The exit starts 100 m before the route's end; the lane changes need more than 20 m before it.
+        ScenarioType(
+            "SequentialLaneChange", build_sequential_lane_change, {}, road={"length": (125.0, 400.0)}
+        ),
         ScenarioType(
             "NonSignalizedJunctionLeftTurn", build_junction_left_turn, {"oncoming_gap": (10.0, 200.0, 80.0)}
         ),
@@ -771,6 +779,7 @@ SCENARIO_TYPES: dict[str, ScenarioType] = {
             "BlockedIntersection",
             build_blocked_intersection,
             {"blocker_offset": (-6.0, 15.0, 4.0), "wait_time": (1.0, 20.0, 4.0)},
+            road={"lanes": (1, 1)},  # the route turns right from lane 0, the outermost only with one lane
         ),
     ]
 }

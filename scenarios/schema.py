@@ -96,6 +96,10 @@ class ScenarioSpec(_Strict):
             low, high, _ = allowed[key]
             if not low <= value <= high:
                 raise ValueError(f"params.{key}: {value} is outside {low}..{high}")
+        for key, (low, high) in SCENARIO_TYPES[self.type].road.items():
+            value = getattr(self.road, key)
+            if value is not None and not low <= value <= high:
+                raise ValueError(f"road.{key}: {value:g} is outside {low:g}..{high:g} for {self.type}")
         return self
 
     @property

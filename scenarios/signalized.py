@@ -248,7 +248,10 @@ _FLOW_PARAMS = {
 SIGNALIZED_TYPES = [
     ScenarioType("SignalizedJunctionLeftTurnEnterFlow", build_left_turn_enter_flow, _FLOW_PARAMS, "sumo"),
     ScenarioType("SignalizedJunctionLeftTurn", build_left_turn, _FLOW_PARAMS, "sumo"),
-    ScenarioType("SignalizedJunctionRightTurn", build_right_turn, _FLOW_PARAMS, "sumo"),
+    # The route turns right from lane 0, which is the outermost lane only on a one-lane road.
+    ScenarioType(
+        "SignalizedJunctionRightTurn", build_right_turn, _FLOW_PARAMS, "sumo", road={"lanes": (1, 1)}
+    ),
     ScenarioType(
         "VanillaSignalizedTurnEncounterRedLight",
         build_red_light_turn,

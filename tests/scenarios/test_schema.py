@@ -4,8 +4,8 @@ from pathlib import Path
 
 import pytest
 
-from scenarios.library import SCENARIO_TYPES
-from scenarios.schema import ScenarioFileError, load_scenario, load_suite
+from scenarios.library import SCENARIO_TYPES, build
+from scenarios.schema import ScenarioFileError, ScenarioSpec, load_scenario, load_suite
 
 SUITES = Path(__file__).resolve().parents[2] / "scenarios" / "suites"
 
@@ -54,6 +54,41 @@ def test_out_of_range_parameter(tmp_path):
         write(tmp_path, 'route_id = "a"\ntype = "StaticCutIn"\nparams = { cut_speed = 99.0 }\n')
     )
     assert "params.cut_speed" in message and "2.0..12.0" in message
+
+
+@pytest.mark.parametrize(
+    ("scenario_type", "road", "refused"),
+    [
+        ("StaticCutIn", "lanes = 1", "road.lanes: 1 is outside 2..5 for StaticCutIn"),
+        (
+            "SequentialLaneChange",
+            "length = 120.0",
+            "road.length: 120 is outside 125..400 for SequentialLaneChange",
+        ),
+        ("BlockedIntersection", "lanes = 2", "road.lanes: 2 is outside 1..1 for BlockedIntersection"),
+        ("HazardAtSideLaneTwoWays", "lanes = 3", "road.lanes: 3 is outside 1..1"),
+        ("ConstructionObstacleTwoWays", "lanes = 2", "road.lanes: 2 is outside 1..1"),
+    ],
+)
+def test_road_settings_a_type_cannot_lay_out_are_refused(tmp_path, scenario_type, road, refused):
+    message = error_of(write(tmp_path, f'route_id = "a"\ntype = "{scenario_type}"\nroad = {{ {road} }}\n'))
+    assert refused in message
+
+
+@pytest.mark.parametrize(
+    ("scenario_type", "road"),
+    [
+        ("StaticCutIn", {"lanes": 2}),
+        ("StaticCutIn", {"lanes": 5, "length": 100.0}),
+        ("SequentialLaneChange", {"length": 125.0}),
+        ("SequentialLaneChange", {"length": 125.0, "lanes": 5, "curve_radius": 40.0}),
+        ("BlockedIntersection", {"lanes": 1, "curve_radius": 40.0}),
+        ("HazardAtSideLaneTwoWays", {"lanes": 1, "length": 100.0}),
+    ],
+)
+def test_road_settings_at_the_edge_of_a_type_s_bounds_build(scenario_type, road):
+    spec = ScenarioSpec.model_validate({"route_id": "a", "type": scenario_type, "road": road})
+    assert build(spec).route.length > 0
 
 
 def test_parameter_of_another_type(tmp_path):
