@@ -203,18 +203,18 @@ def load_rig(path: str | Path) -> Rig:
     """Load and validate a TOML rig file; raises RigError naming the file, field and allowed values."""
     path = Path(path)
     try:
-        data = tomllib.loads(path.read_text())
-    except (OSError, tomllib.TOMLDecodeError) as exc:
+        data = tomllib.loads(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as exc:
         raise RigError(f"{path}: cannot read the rig file: {exc}") from exc
     try:
         return Rig.model_validate(data)
     except ValidationError as exc:
-        lines = []
-        for err in exc.errors():
-            field = ".".join(str(part) for part in err["loc"]) or "(top level)"
-            allowed = err["msg"]
-            ctx = err.get("ctx") or {}
-            if "expected" in ctx:
-                allowed += f" (allowed: {ctx['expected']})"
-            lines.append(f"{path}: field `{field}`: {allowed}; got {err.get('input')!r}")
-        raise RigError("\n".join(lines)) from exc
+        # The first problem only: the message is one line.
+        err = exc.errors()[0]
+        field = ".".join(str(part) for part in err["loc"]) or "(top level)"
+        allowed = err["msg"]
+        ctx = err.get("ctx") or {}
+        if "expected" in ctx:
+            allowed += f" (allowed: {ctx['expected']})"
+        more = f" (and {len(exc.errors()) - 1} more)" if len(exc.errors()) > 1 else ""
+        raise RigError(f"{path}: field `{field}`: {allowed}; got {err.get('input')!r}{more}") from exc

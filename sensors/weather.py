@@ -1,6 +1,6 @@
 """Weather and light: how a Weather turns into the rasteriser's colours, light and image effects.
 
-`look_for(weather, time)` gives a `Look`: surface albedos, sky colours, sun and ambient light, fog
+`look_for(weather)` gives a `Look`: surface albedos, sky colours, sun and ambient light, fog
 density and colour, contrast loss, wet-road sheen, rain streaks, night lighting (ego headlights, street
 lamps, glowing lights) and sensor noise, each scaled by the condition's intensity 0..1; a secondary
 condition (night with rain) is applied on top. `post_process` draws what is per-pixel random (rain

@@ -31,7 +31,6 @@ class ClosedLoop:
         self.tracker = PIDTracker()
         self.done = False
         self.world: WorldState | None = None
-        self.last_control = Control()
 
     def reset(self) -> WorldState:
         self.world = self.sim.reset()
@@ -50,7 +49,6 @@ class ClosedLoop:
                 control = plan.control
             else:
                 control = self._track(plan, planned_at, world.ego)
-            self.last_control = control
             self.world = self.sim.step(control)
             if self.on_tick(self.world):
                 self.done = True

@@ -49,10 +49,6 @@ class Route:
     def length(self) -> float:
         return float(self.stations[-1])
 
-    @property
-    def goal(self) -> np.ndarray:
-        return self.waypoints[-1]
-
     def nearest_index(self, xy: np.ndarray, hint: int = 0, window: int = 60) -> int:
         """Index of the waypoint nearest `xy`, searched in a window from `hint` onwards."""
         lo = max(0, hint - 5)
@@ -144,7 +140,7 @@ def build_route(map_data: MapData, route_id: str, legs: list[Leg]) -> Route:
     raw_lanes = np.concatenate(piece_lanes)
     raw_cmds = np.concatenate(piece_cmds)
     waypoints = resample_polyline(raw, WAYPOINT_STEP)
-    # Attribute lane and command from the nearest raw sample.
+    # Attribute lane and command from the first raw sample at or after each waypoint's station.
     seg = np.linalg.norm(np.diff(raw, axis=0), axis=1)
     raw_s = np.concatenate([[0.0], np.cumsum(seg)])
     stations = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(waypoints, axis=0), axis=1))])

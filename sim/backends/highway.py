@@ -7,8 +7,9 @@ the traffic reacts to them.
 Stock highway-env's `Road` costs O(N^2) per tick: every neighbour query projects every vehicle
 onto the lane, collisions are checked over all pairs and each vehicle's lane is searched over the
 whole network. `IndexedRoad` keeps the same IDM/MOBIL decisions but answers neighbour queries from
-a per-tick index of vehicles sorted by station on each lane, checks collisions only for pairs whose
-bounding circles can touch, and updates lanes by looking at the current lane's neighbours first.
+a per-tick index of vehicles sorted by station on each lane, runs highway-env's collision handling
+only for pairs whose swept bounding circles can touch (found by one vectorised distance test over all
+pairs, not a Python loop), and updates lanes by looking at the current lane's neighbours first.
 """
 
 from __future__ import annotations

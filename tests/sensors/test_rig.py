@@ -1,5 +1,7 @@
 from __future__ import annotations
 
+import re
+
 import numpy as np
 import pytest
 
@@ -64,9 +66,26 @@ def test_malformed_rig_file_names_file_field_and_allowed(tmp_path, snippet, fiel
     with pytest.raises(RigError) as err:
         load_rig(bad)
     message = str(err.value)
-    assert str(bad) in message and field in message and allowed in message
+    assert str(bad) in message and field in message and allowed in message and "\n" not in message
+
+
+def test_two_bad_fields_give_one_line_naming_the_first(tmp_path):
+    text = (RIG_DIR / "default.toml").read_text()
+    head, rest = text.split("[[cameras]]", 1)
+    lines = [ln for ln in rest.splitlines() if not ln.startswith(("fov_deg ", "width "))]
+    bad = tmp_path / "bad_rig.toml"
+    bad.write_text(head + "[[cameras]]\nfov_deg = 200.0\nwidth = 'wide'\n" + "\n".join(lines))
+    with pytest.raises(RigError) as err:
+        load_rig(bad)
+    message = str(err.value)
+    # The other cameras lose their width too, so more than one more problem is counted.
+    assert "\n" not in message and "cameras.0.fov_deg" in message and re.search(r"\(and \d+ more\)$", message)
 
 
 def test_unreadable_rig_file(tmp_path):
     with pytest.raises(RigError, match="missing.toml"):
         load_rig(tmp_path / "missing.toml")
+    binary = tmp_path / "binary.toml"
+    binary.write_bytes(b"\xff\xfe\x00 not utf-8")
+    with pytest.raises(RigError, match="binary.toml: cannot read the rig file"):
+        load_rig(binary)

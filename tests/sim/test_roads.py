@@ -41,9 +41,9 @@ def test_highway_env_lanes_match_our_primitives(x, y, heading, radius, angle, si
         ours = shape.position(s, d)
         theirs = np.array([lane.position(si, d) for si in s])
         assert ours == pytest.approx(theirs, abs=1e-9)
-        assert np.cos(shape.heading_at(s)) == pytest.approx(
-            np.cos([lane.heading_at(si) for si in s]), abs=1e-9
-        )
+        # The wrapped difference of the headings: a mirrored or negated heading shows, a 2 pi turn does not.
+        turn = shape.heading_at(s) - np.array([lane.heading_at(si) for si in s])
+        assert np.angle(np.exp(1j * turn)) == pytest.approx(np.zeros_like(s), abs=1e-9)
 
 
 def test_arc_offset_and_reverse_are_consistent():
