@@ -276,9 +276,17 @@ def stopped_outcome(job: RouteJob, error: str, wall_time: float) -> RouteOutcome
 
 def plan_meta(job: RouteJob) -> RouteMeta:
     """The planned route's meta without driving it; the scene is built only where the meta needs it
-    (the first junction of Traffic_Signs routes)."""
-    needs_scene = job.spec.type in ABILITIES["Traffic_Signs"]
-    return route_meta(job, build(seeded_spec(job)) if needs_scene else None)
+    (the first junction of Traffic_Signs routes). A scene that fails to build leaves the meta without
+    its junction: the route then fails to set up where it runs, as a route of any other type would,
+    and does not take the run down here."""
+    if job.spec.type not in ABILITIES["Traffic_Signs"]:
+        return route_meta(job)
+    try:
+        scene = build(seeded_spec(job))
+    except Exception as exc:  # noqa: BLE001 - reported; the route's own run reports it again
+        logger.warning("route %s: its scene does not build (%s)", job.meta_route_id, exc)
+        return route_meta(job)
+    return route_meta(job, scene)
 
 
 @dataclass(frozen=True)

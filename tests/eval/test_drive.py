@@ -112,3 +112,19 @@ def test_a_corrupt_checkpoint_is_one_line_and_exit_2(tmp_path, capsys):
     )
     err = capsys.readouterr().err.strip()
     assert code == 2 and "bad.safetensors" in err and "\n" not in err
+
+
+def test_a_traffic_signs_scene_that_fails_to_build_does_not_take_the_run_down(tmp_path, monkeypatch, caplog):
+    from agent.registry import make_agent
+    from eval import runner
+    from scenarios.schema import ScenarioSpec
+
+    def failing_build(spec):  # a fake, for this test only: the scene of a spec that cannot be laid out
+        raise KeyError(("i3", "i0~", 0))
+
+    monkeypatch.setattr(runner, "build", failing_build)
+    spec = ScenarioSpec.model_validate({"route_id": "9", "type": "NonSignalizedJunctionLeftTurn"})
+    job = runner.RouteJob(0, spec, 0, 0, tmp_path, make_agent)
+    meta = runner.plan_meta(job)
+    assert meta.junction_completion is None and meta.route_id == job.meta_route_id
+    assert "its scene does not build" in caplog.text
