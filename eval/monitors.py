@@ -954,6 +954,10 @@ class RouteMonitor:
         }
         if self.meta.spec_sha256 is not None:
             record["meta"]["spec_sha256"] = self.meta.spec_sha256
+        # What the abilities need beyond Bench2Drive's fields, so `sparc-sim report` scores as the run did.
+        record["meta"]["scenario_type"] = self.meta.scenario_type
+        if self.meta.junction_completion is not None:
+            record["meta"]["junction_completion"] = self.meta.junction_completion
         logger.info(
             "route %s: %s, DS %.2f", self.route.route_id, record["status"], record["scores"]["score_composed"]
         )

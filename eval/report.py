@@ -52,14 +52,19 @@ class Run:
 
 
 def _meta(record: Mapping[str, Any]) -> RouteMeta:
+    """The route's meta as the run had it. Records written before the runner stored the scenario type
+    and the first junction's completion in their `meta` fall back to the type in the scenario name and
+    to no junction (their Traffic_Signs junction half then counts as failed, with a warning)."""
+    extra = record.get("meta") if isinstance(record.get("meta"), Mapping) else {}
     return RouteMeta(
         index=int(record["index"]),
         route_id=record["route_id"],
         scenario_name=record["scenario_name"],
-        scenario_type=str(record["scenario_name"]).rsplit("_", 1)[0],
+        scenario_type=str(extra.get("scenario_type") or str(record["scenario_name"]).rsplit("_", 1)[0]),
         town_name=record.get("town_name", ""),
         weather_id=record.get("weather_id", ""),
         save_name=record["save_name"],
+        junction_completion=extra.get("junction_completion"),
     )
 
 
@@ -73,6 +78,9 @@ def read_record(path: Path) -> dict[str, Any]:
         if not isinstance(record, dict):
             raise ValueError("not a JSON object")
         validate_record(record, _meta(record))
+        junction = record["meta"].get("junction_completion")
+        if junction is not None and (isinstance(junction, bool) or not isinstance(junction, (int, float))):
+            raise ValueError(f"meta.junction_completion is {junction!r}, not a number")
     except KeyError as error:
         raise ReportError(f"{path}: not a route record (no field {error})") from None
     except (ValueError, TypeError) as error:

@@ -54,7 +54,13 @@ def test_straight_drive_completes_once_past_the_goal():
     # Min speed messages are infractions: the route is Completed, not Perfect.
     assert record["status"] == "Completed"
     assert record["num_infractions"] == 17
-    assert record["meta"] == {"route_length": 100.0, "duration_game": 10.05, "duration_system": 1.234}
+    # Bench2Drive's three fields, and the scenario type the abilities need (no junction on this route).
+    assert record["meta"] == {
+        "route_length": 100.0,
+        "duration_game": 10.05,
+        "duration_system": 1.234,
+        "scenario_type": "ParkingExit",
+    }
     assert list(record) == [
         "index",
         "route_id",

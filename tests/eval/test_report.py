@@ -128,3 +128,20 @@ def test_a_corrupt_record_is_a_one_line_error_and_writes_nothing(tmp_path, capsy
         err = capsys.readouterr().err.strip()
         assert "records/" in err and "route record" in err and "\n" not in err
         assert not out.exists()
+
+
+def test_the_report_scores_traffic_signs_as_the_run_did(tmp_path):
+    from eval.report import load_run
+    from eval.scoring import ABILITIES
+
+    run = tmp_path / "expert"
+    args = ["drive", "--agent", "expert", "--suite", "dev10", "--routes", "2091", "--out", str(run)]
+    assert main(args) == 0
+    record = next((run / "records").glob("*.json"))
+    assert '"junction_completion"' in record.read_text()
+    abilities = dict(load_run(run).summary.abilities)
+    # The expert passes this NonSignalizedJunctionLeftTurn route and its first junction: both halves count.
+    assert "NonSignalizedJunctionLeftTurn" in ABILITIES["Traffic_Signs"]
+    assert abilities["Traffic_Signs"] == 1.0
+    summary = (run / "summary.md").read_text()
+    assert "Traffic_Signs" in summary and "100.0" in summary
