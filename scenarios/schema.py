@@ -5,8 +5,10 @@ Every error names the file, the field and what is allowed, in one line.
 
 from __future__ import annotations
 
+import re
+from collections.abc import Mapping
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal
 
 import tomllib
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
@@ -19,6 +21,9 @@ BackendName = Literal["highway", "sumo"]
 
 class ScenarioFileError(ValueError):
     """A scenario, suite or sweep file that cannot be used. The message is one line."""
+
+
+ROUTE_ID_PATTERN = r"^[A-Za-z0-9_.-]+$"
 
 
 class _Strict(BaseModel):
@@ -58,7 +63,7 @@ class TrafficDensity(_Strict):
 class ScenarioSpec(_Strict):
     """One route with one scenario."""
 
-    route_id: str = Field(min_length=1, pattern=r"^[A-Za-z0-9_.-]+$")
+    route_id: str = Field(min_length=1, pattern=ROUTE_ID_PATTERN)
     type: str
     name: str | None = None
     town: str = "Synthetic"
@@ -141,14 +146,23 @@ class SuiteSpec(_Strict):
             if self.types == "all"
             else self.types
         )
+        for n, t in enumerate(types):
+            if t not in SCENARIO_TYPES:
+                allowed = ", ".join(sorted(SCENARIO_TYPES))
+                raise ValueError(f"types.{n}: unknown scenario type {t!r}; allowed: {allowed}")
+        if types and self.variants and not re.fullmatch(ROUTE_ID_PATTERN, f"{self.name}_x"):
+            raise ValueError(
+                f"name: {self.name!r} starts every generated route id; use letters, digits, '_', '.' and '-'"
+            )
         routes = list(self.routes)
         for n, t in enumerate(types):
             for k, v in enumerate(self.variants):
-                routes.append(
-                    ScenarioSpec(
+                # A generated route's problem is the variant's (or the type's), not a field of the file.
+                try:
+                    spec = ScenarioSpec(
                         route_id=f"{self.name}_{t}_{v.suffix}",
                         type=t,
-                        backend=SCENARIO_TYPES[t].backend if t in SCENARIO_TYPES else "highway",
+                        backend=SCENARIO_TYPES[t].backend,
                         seed=self.seed + 1000 * n + k,
                         road=v.road,
                         traffic=v.traffic,
@@ -156,7 +170,10 @@ class SuiteSpec(_Strict):
                         weather=v.weather,
                         weather_id=v.weather_id,
                     )
-                )
+                except ValidationError as exc:
+                    err = exc.errors()[0]
+                    raise ValueError(f"variants.{k} ({v.suffix}) with type {t}: {_located(err)}") from None
+                routes.append(spec)
         if not routes:
             raise ValueError("routes: a suite needs at least one route (routes, or types with variants)")
         ids = [r.route_id for r in routes]
@@ -171,12 +188,16 @@ class SuiteSpec(_Strict):
 
 def _format_error(path: Path, exc: ValidationError) -> str:
     err = exc.errors()[0]
-    loc = ".".join(str(p) for p in err["loc"]) or "(top level)"
-    msg = err["msg"].removeprefix("Value error, ")
-    if err["type"] == "extra_forbidden":
-        msg = "unknown field"
     more = f" (and {len(exc.errors()) - 1} more)" if len(exc.errors()) > 1 else ""
-    return f"{path}: {loc}: {msg}{more}"
+    return f"{path}: {_located(err)}{more}"
+
+
+def _located(err: Mapping[str, Any]) -> str:
+    """'field.path: message' of one pydantic error. A model-wide check has no location: its message
+    starts with the field it is about."""
+    loc = ".".join(str(part) for part in err["loc"])
+    msg = "unknown field" if err["type"] == "extra_forbidden" else err["msg"].removeprefix("Value error, ")
+    return f"{loc}: {msg}" if loc else msg
 
 
 def _read_toml(path: Path) -> dict:

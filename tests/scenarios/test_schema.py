@@ -91,6 +91,27 @@ def test_road_settings_at_the_edge_of_a_type_s_bounds_build(scenario_type, road)
     assert build(spec).route.length > 0
 
 
+@pytest.mark.parametrize(
+    ("text", "fragment"),
+    [
+        (
+            'name = "my suite"\ntypes = ["StaticCutIn"]\n[[variants]]\nsuffix = "v0"\n',
+            ": name: 'my suite' starts every generated route id",
+        ),
+        (
+            'name = "s"\ntypes = ["StaticCutIn", "Teleport"]\n[[variants]]\nsuffix = "v0"\n',
+            ": types.1: unknown scenario type 'Teleport'",
+        ),
+        (
+            'name = "s"\ntypes = "all"\n[[variants]]\nsuffix = "v0"\nroad = { lanes = 1 }\n',
+            ": variants.0 (v0) with type StaticCutIn: road.lanes: 1 is outside 2..5",
+        ),
+    ],
+)
+def test_a_suite_s_generated_routes_are_blamed_on_the_suite_s_fields(tmp_path, text, fragment):
+    assert fragment in error_of(write(tmp_path, text))
+
+
 def test_parameter_of_another_type(tmp_path):
     message = error_of(write(tmp_path, 'route_id = "a"\ntype = "StaticCutIn"\nparams = { decel = 5.0 }\n'))
     assert "params.decel" in message and "cut_speed" in message
