@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import copy
+
 from sim.backends import make_backend
 from sim.backends.base import PlacedActor, TrafficBackend
 from sim.dynamics import BicycleParams, step_bicycle
@@ -10,7 +12,9 @@ from sim.types import DT, EGO_LWH, ActorKind, Control, EgoState, WorldState
 
 
 class Simulation:
-    """Steps one Scene. `reset` returns the first WorldState; `step(control)` the next one."""
+    """Steps one Scene. `reset` returns the first WorldState; `step(control)` the next one. Each reset
+    starts from fresh copies of the scene's scripted behaviours, which keep state as they run, so a
+    second episode replays the first rather than continuing from its end."""
 
     def __init__(
         self, scene: Scene, backend: TrafficBackend | None = None, params: BicycleParams = BicycleParams()
@@ -18,6 +22,8 @@ class Simulation:
         self.scene = scene
         self.backend = backend if backend is not None else make_backend(scene.backend)
         self.params = params
+        self._initial_behaviours = copy.deepcopy(scene.behaviours)
+        self.behaviours = copy.deepcopy(self._initial_behaviours)
         self._world: WorldState | None = None
 
     def reset(self) -> WorldState:
@@ -26,8 +32,9 @@ class Simulation:
         ego = scene.ego_start
         placed = [_ego_actor(ego)]
         world0 = self._assemble(0, ego, events=(), wrong_lane=False, scripted=())
+        self.behaviours = copy.deepcopy(self._initial_behaviours)
         scripted = []
-        for behaviour in scene.behaviours:
+        for behaviour in self.behaviours:
             scripted += behaviour.step(world0, 0.0)
         self.backend.place(placed + scripted)
         self._world = self._assemble(
@@ -45,12 +52,12 @@ class Simulation:
         ego = step_bicycle(world.ego, control, DT, self.params)
         scripted: list[PlacedActor] = []
         events = []
-        for behaviour in self.scene.behaviours:
+        for behaviour in self.behaviours:
             scripted += behaviour.step(world, DT)
             events += behaviour.drain_events()
         self.backend.place([_ego_actor(ego)] + scripted)
         self.backend.step(DT)
-        wrong_lane = any(b.wrong_lane_allowed for b in self.scene.behaviours)
+        wrong_lane = any(b.wrong_lane_allowed for b in self.behaviours)
         self._world = self._assemble(
             world.tick + 1, ego, tuple(events), wrong_lane, tuple(a.id for a in scripted)
         )

@@ -109,3 +109,21 @@ def test_blocker_leaves_after_the_ego_waited():
     trace = run(behaviour, ego_x0=38.0, seconds=6.0, ego_speed=0.0)
     assert not any(p[0].speed > 0 for t, p in trace if t < 2.9)
     assert behaviour.released and trace[-1][1][0].speed > 0
+
+
+@pytest.mark.parametrize("scenario_type", ["HardBreakRoute", "StaticCutIn", "ParkingCrossingPedestrian"])
+def test_a_second_reset_replays_the_first_episode(scenario_type):
+    from scenarios.library import build
+    from scenarios.schema import ScenarioSpec
+    from sim.simulation import Simulation
+    from sim.types import Control
+
+    def episode(sim: Simulation) -> list:
+        worlds = [sim.reset()]
+        worlds += [sim.step(Control(throttle=0.6)) for _ in range(300)]
+        return [(w.tick, w.ego.x, w.ego.y, w.actors.id.tolist(), w.actors.xyz.tolist()) for w in worlds]
+
+    sim = Simulation(build(ScenarioSpec.model_validate({"route_id": "r", "type": scenario_type})))
+    first = episode(sim)
+    assert episode(sim) == first
+    assert first[0][4] != first[-1][4]  # the actors did move, so a replay from where they ended would show
