@@ -150,12 +150,12 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     try:
         make_agent(agent, checkpoint)  # fail fast on a bad agent or checkpoint
     except AgentError as error:
-        # Name the sweep file's field where the bad value came from the file, not the command line.
-        message = str(error)
-        for field, given in (("agent", args.agent), ("checkpoint", args.checkpoint)):
-            if given is None and message.startswith(f"--{field}"):
-                message = f"sweep {args.file}: field '{field}': " + message[len(field) + 2 :].lstrip(": ")
-        raise AgentError(message) from None
+        # A bad value from the sweep file is the file's field, not a flag the user never gave.
+        given = args.agent if error.option == "agent" else args.checkpoint
+        if given is not None:
+            raise
+        field = f"sweep {args.file}: field '{error.option}'"
+        raise UsageError(f"{field}: {error.detail.lstrip(': ')}") from None
     executor = _executor(args)
     result = run_sweep(
         spec,

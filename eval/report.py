@@ -78,9 +78,6 @@ def read_record(path: Path) -> dict[str, Any]:
         if not isinstance(record, dict):
             raise ValueError("not a JSON object")
         validate_record(record, _meta(record))
-        junction = record["meta"].get("junction_completion")
-        if junction is not None and (isinstance(junction, bool) or not isinstance(junction, (int, float))):
-            raise ValueError(f"meta.junction_completion is {junction!r}, not a number")
     except KeyError as error:
         raise ReportError(f"{path}: not a route record (no field {error})") from None
     except (ValueError, TypeError) as error:

@@ -220,6 +220,9 @@ def validate_record(record: Any, meta: RouteMeta) -> None:
             or not all(_is_number(values[key]) for key in wanted)
         ):
             raise ValueError(f"{group} must hold the numbers {sorted(wanted)}")
+    junction = record["meta"].get("junction_completion")
+    if junction is not None and not _is_number(junction):
+        raise ValueError(f"meta.junction_completion is {junction!r}, not a number")
     # Records written before the digest existed have none and are taken as they are.
     driven = record["meta"].get("spec_sha256")
     if meta.spec_sha256 is not None and driven is not None and driven != meta.spec_sha256:

@@ -88,7 +88,7 @@ NUMERIC_TARGETS: dict[str, type[_Strict]] = {"road": RoadSpec, "traffic": Traffi
 class Range(_Strict):
     """start, start + step, ... up to stop (included when it falls on a step)."""
 
-    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
+    model_config = ConfigDict(allow_inf_nan=False)  # merged with _Strict's
     start: float
     stop: float
     step: float = Field(gt=0.0)
@@ -109,7 +109,7 @@ class Range(_Strict):
 class Distribution(_Strict):
     """uniform(low, high), or normal(mean, std) clipped to low..high when given."""
 
-    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
+    model_config = ConfigDict(allow_inf_nan=False)  # merged with _Strict's
     kind: Literal["uniform", "normal"]
     low: float | None = None
     high: float | None = None

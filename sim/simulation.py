@@ -22,8 +22,8 @@ class Simulation:
         self.scene = scene
         self.backend = backend if backend is not None else make_backend(scene.backend)
         self.params = params
-        self._initial_behaviours = copy.deepcopy(scene.behaviours)
-        self.behaviours = copy.deepcopy(self._initial_behaviours)
+        # Only copies run, so the scene's own behaviours stay as built.
+        self.behaviours = copy.deepcopy(scene.behaviours)
         self._world: WorldState | None = None
 
     def reset(self) -> WorldState:
@@ -32,7 +32,7 @@ class Simulation:
         ego = scene.ego_start
         placed = [_ego_actor(ego)]
         world0 = self._assemble(0, ego, events=(), wrong_lane=False, scripted=())
-        self.behaviours = copy.deepcopy(self._initial_behaviours)
+        self.behaviours = copy.deepcopy(scene.behaviours)
         scripted = []
         for behaviour in self.behaviours:
             scripted += behaviour.step(world0, 0.0)

@@ -17,6 +17,7 @@ import hashlib
 import json
 import struct
 import time
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -192,6 +193,20 @@ def _json(path: Path, header: dict[str, Any], key: str) -> Any:
         raise CheckpointError(path, key, f"not valid JSON ({exc})") from exc
 
 
+def tensor_mismatch(
+    stored: Mapping[str, Sequence[int]], expected: Mapping[str, Sequence[int]]
+) -> tuple[str, str] | None:
+    """The first tensor, by shape, that does not fit a model: (name, 'missing' | 'shape') in the
+    model's order, then (name, 'extra') for the first stored tensor the model lacks; None if all fit."""
+    for name, shape in expected.items():
+        if name not in stored:
+            return name, "missing"
+        if list(stored[name]) != list(shape):
+            return name, "shape"
+    extra = sorted(set(stored) - set(expected))
+    return (extra[0], "extra") if extra else None
+
+
 def read_info(path: str | Path, radar: bool | None = None) -> tuple[bytes, dict[str, Any], CheckpointInfo]:
     """Parse and check the header; `radar` (when given) must match the checkpoint's config."""
     path = Path(path)
@@ -242,28 +257,28 @@ def load_checkpoint(
     model = SparcAdModel(info.config)
     expected = model.state_dict()
     stored = {name: entry for name, entry in header.items() if name != "__metadata__"}
-    for name, tensor in expected.items():
-        if name not in stored:
-            raise CheckpointError(
-                path, f"tensor '{name}'", f"missing; the '{info.config.name}' model needs it"
-            )
-        shape = list(stored[name]["shape"])
-        if shape != list(tensor.shape):
+    config_name = info.config.name
+    mismatch = tensor_mismatch(
+        {k: e["shape"] for k, e in stored.items()}, {k: t.shape for k, t in expected.items()}
+    )
+    if mismatch is not None:
+        tensor, kind = mismatch
+        if kind == "missing":
+            problem = f"missing; the '{config_name}' model needs it"
+        elif kind == "extra":
+            problem = f"is not part of the '{config_name}' model"
+        else:
+            shape, wanted = list(stored[tensor]["shape"]), list(expected[tensor].shape)
+            problem = f"has shape {shape}, the '{config_name}' config expects {wanted}"
+        raise CheckpointError(path, f"tensor '{tensor}'", problem)
+    for tensor, value in expected.items():
+        allowed = STORED_AS.get(DTYPES.get(value.dtype), (DTYPES.get(value.dtype),))
+        if stored[tensor]["dtype"] not in allowed:
             raise CheckpointError(
                 path,
-                f"tensor '{name}'",
-                f"has shape {shape}, the '{info.config.name}' config expects {list(tensor.shape)}",
+                f"tensor '{tensor}'",
+                f"has dtype {stored[tensor]['dtype']}, expected {' or '.join(allowed)}",
             )
-        allowed = STORED_AS.get(DTYPES.get(tensor.dtype), (DTYPES.get(tensor.dtype),))
-        if stored[name]["dtype"] not in allowed:
-            raise CheckpointError(
-                path,
-                f"tensor '{name}'",
-                f"has dtype {stored[name]['dtype']}, expected {' or '.join(allowed)}",
-            )
-    extra = sorted(set(stored) - set(expected))
-    if extra:
-        raise CheckpointError(path, f"tensor '{extra[0]}'", f"is not part of the '{info.config.name}' model")
     digest = hashlib.sha256(blob[_data_offset(blob) :]).hexdigest()
     if digest != _metadata(path, header, "sha256"):
         raise CheckpointError(

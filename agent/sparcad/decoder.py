@@ -149,7 +149,9 @@ class SparseHead(nn.Module, ABC):
         memory_embed = None if memory is None else self.encoder(memory.anchor)
         embed = self.encoder(anchor)
         anchors, logits = [], []
-        merged = False  # whether the queue's seeds now lead the instances, as the cache assumes
+        # The first layer's refinement puts the queue's seeds first (every layer ends with one); a
+        # single layer does not merge, and then the cache must not assume seeds lead the instances.
+        merges = memory is not None and len(self.layer_ops) > 1
         for index, (ops, modules) in enumerate(zip(self.layer_ops, self.layers, strict=True)):
             for op, module in zip(ops, modules, strict=True):
                 if op == "radar":
@@ -169,9 +171,8 @@ class SparseHead(nn.Module, ABC):
                     anchor, layer_logits = module(feat, embed, anchor)
                     anchors.append(anchor)
                     logits.append(layer_logits)
-                    if index == 0 and memory is not None and len(self.layer_ops) > 1:
+                    if index == 0 and merges:
                         feat, anchor = self.bank.merge(feat, anchor, layer_logits, memory)
-                        merged = True
                     embed = self.encoder(anchor)
-        self.bank.cache(feat, anchor, logits[-1], memory if merged else None)
+        self.bank.cache(feat, anchor, logits[-1], memory if merges else None)
         return HeadOutput(feat=feat, embed=embed, anchors=anchors, logits=logits)

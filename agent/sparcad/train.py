@@ -39,7 +39,7 @@ from safetensors import safe_open
 from safetensors.torch import save_file
 
 from agent.sparcad.anchors import kmeans_anchors, load_anchors, save_anchors
-from agent.sparcad.checkpoint import Provenance, save_checkpoint
+from agent.sparcad.checkpoint import Provenance, save_checkpoint, tensor_mismatch
 from agent.sparcad.config import EGO_RADAR_LAYER, ModelConfig, get_config
 from agent.sparcad.dataset import (
     LogCache,
@@ -255,9 +255,9 @@ def load_state(
         raise
     except Exception as exc:  # OSError, a bad header's JSON, or safetensors' own error type
         raise TrainError(f"{path}: not a readable training state ({exc})") from None
-    weights = {k[len("model.") :]: v for k, v in tensors.items() if k.startswith("model.")}
-    _check_shapes(path, "model.", weights, model.state_dict())
-    model.load_state_dict(weights)
+    weights = {k: v for k, v in tensors.items() if k.startswith("model.")}
+    _check_shapes(path, weights, {f"model.{k}": v.shape for k, v in model.state_dict().items()})
+    model.load_state_dict({k[len("model.") :]: v for k, v in weights.items()})
     try:
         step, elapsed_s = int(meta["step"]), float(meta["elapsed_s"])
         steps = {int(i): float(s) for i, s in json.loads(meta["optim_steps"]).items()}
@@ -269,21 +269,17 @@ def load_state(
     params = [p for group in optimizer.param_groups for p in group["params"]]
     if any(not 0 <= i < len(params) for i in steps):
         raise TrainError(f"{path}: optim_steps names parameters beyond this run's {len(params)}")
-    moments = {
-        f"{i}.{kind}": tensors.get(f"optim.{i}.{kind}") for i in steps for kind in ("exp_avg", "exp_avg_sq")
+    moment_shapes = {
+        f"optim.{i}.{kind}": params[i].shape for i in steps for kind in ("exp_avg", "exp_avg_sq")
     }
-    _check_shapes(
-        path,
-        "optim.",
-        {k: v for k, v in moments.items() if v is not None},
-        {k: params[int(k.split(".")[0])] for k in moments},
-    )
+    moments = {k: v for k, v in tensors.items() if k in moment_shapes}
+    _check_shapes(path, moments, moment_shapes)
     opt = optimizer.state_dict()
     opt["state"] = {
         i: {
             "step": torch.tensor(s),
-            "exp_avg": moments[f"{i}.exp_avg"],
-            "exp_avg_sq": moments[f"{i}.exp_avg_sq"],
+            "exp_avg": moments[f"optim.{i}.exp_avg"],
+            "exp_avg_sq": moments[f"optim.{i}.exp_avg_sq"],
         }
         for i, s in steps.items()
     }
@@ -294,20 +290,20 @@ def load_state(
     return RunState(step, elapsed_s, model, optimizer)
 
 
-def _check_shapes(
-    path: Path, prefix: str, stored: dict[str, torch.Tensor], expected: dict[str, torch.Tensor]
-) -> None:
+def _check_shapes(path: Path, stored: dict[str, torch.Tensor], expected: dict[str, torch.Size]) -> None:
     """TrainError naming the first tensor of a saved state that is missing, extra or of the wrong shape."""
-    for name in sorted(set(stored) | set(expected)):
-        if name not in stored:
-            raise TrainError(f"{path}: tensor '{prefix}{name}' missing; this run's model needs it")
-        if name not in expected:
-            raise TrainError(f"{path}: tensor '{prefix}{name}' is not part of this run's model")
-        if stored[name].shape != expected[name].shape:
-            raise TrainError(
-                f"{path}: tensor '{prefix}{name}' has shape {list(stored[name].shape)}, "
-                f"this run's model needs {list(expected[name].shape)}"
-            )
+    mismatch = tensor_mismatch({k: v.shape for k, v in stored.items()}, expected)
+    if mismatch is None:
+        return
+    name, kind = mismatch
+    if kind == "missing":
+        raise TrainError(f"{path}: tensor '{name}' missing; this run's model needs it")
+    if kind == "extra":
+        raise TrainError(f"{path}: tensor '{name}' is not part of this run's model")
+    raise TrainError(
+        f"{path}: tensor '{name}' has shape {list(stored[name].shape)}, "
+        f"this run's model needs {list(expected[name])}"
+    )
 
 
 def _append_jsonl(path: Path, row: dict[str, Any]) -> None:
