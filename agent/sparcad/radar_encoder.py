@@ -24,14 +24,26 @@ GRID_BITS = 10
 PAD_CODE = 1 << 62
 
 
+def _spread_bits(bits: int) -> np.ndarray:
+    """(2**bits,) int64: value v with its bit b moved to bit 3 b, the other bits zero."""
+    values = np.arange(1 << bits, dtype=np.int64)
+    spread = np.zeros_like(values)
+    for b in range(bits):
+        spread |= ((values >> b) & 1) << (3 * b)
+    return spread
+
+
+# A lookup table makes a Morton code three gathers instead of 3 x GRID_BITS passes over the points (0.2 ms
+# against 11 us for a step's 210 points).
+_SPREAD = _spread_bits(GRID_BITS)
+
+
 def morton_code(grid: np.ndarray, bits: int = GRID_BITS) -> np.ndarray:
     """Z-order code of integer voxel coordinates grid (..., 3) in [0, 2**bits): x, y, z bits interleaved."""
+    if not 0 < bits <= GRID_BITS:
+        raise ValueError(f"bits must be 1 to {GRID_BITS}, got {bits}")
     grid = grid.astype(np.int64)
-    code = np.zeros(grid.shape[:-1], dtype=np.int64)
-    for b in range(bits):
-        for axis in range(3):
-            code |= ((grid[..., axis] >> b) & 1) << (3 * b + axis)
-    return code
+    return _SPREAD[grid[..., 0]] | (_SPREAD[grid[..., 1]] << 1) | (_SPREAD[grid[..., 2]] << 2)
 
 
 def hilbert_code(grid: np.ndarray, bits: int = GRID_BITS) -> np.ndarray:

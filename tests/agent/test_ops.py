@@ -7,6 +7,8 @@ import math
 import numpy as np
 import pytest
 import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from shapely.geometry import LineString, Point
 from sparcad_helpers import camera_geometry, tiny_config
 from torch.nn import functional as F
@@ -220,6 +222,21 @@ def test_morton_code_interleaves_bits():
         9,
         7,
     ]
+
+
+@settings(max_examples=50, deadline=None)
+@given(st.lists(st.tuples(*[st.integers(0, 1023)] * 3), min_size=1, max_size=40))
+def test_morton_code_matches_bitwise_interleaving(cells):
+    grid = np.array(cells)
+    want = [
+        sum(((int(c[axis]) >> b) & 1) << (3 * b + axis) for b in range(10) for axis in range(3)) for c in grid
+    ]
+    assert morton_code(grid).tolist() == want
+
+
+def test_morton_code_refuses_more_bits_than_its_table():
+    with pytest.raises(ValueError, match="bits must be 1 to 10"):
+        morton_code(np.zeros((1, 3), int), 11)
 
 
 @pytest.mark.parametrize("order", ["z", "z-trans", "hilbert", "hilbert-trans"])

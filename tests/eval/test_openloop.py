@@ -67,11 +67,11 @@ def test_duplicate_prediction_is_a_false_positive():
     truths = [det([[0, 0], [20, 0], [40, 0]], [0, 0, 0])]
     # 0.9 on A, 0.8 a duplicate of A (A is taken, B and C are > 4 m away), 0.7 on B, nothing on C.
     preds = [det([[0, 0], [0.1, 0], [20, 0]], [0, 0, 0], [0.9, 0.8, 0.7])]
-    # TP, FP, TP: recall (1/3, 1/3, 2/3), precision (1, 1/2, 2/3), (0, 1) prepended. At recall r = k/100:
-    # k = 10..33 -> 1; k = 34..66 -> linear from (1/3, 1/2) to (2/3, 2/3), i.e. 1/2 + (r - 1/3) / 2;
-    # k >= 67 -> 0 (np.interp's right=0).
-    # sum(max(p - 0.1, 0)) = 24 * 0.9 + (33 * 0.4 + (16.5 - 11) / 2) = 37.55 over 91 points, / 0.9.
-    expected = 37.55 / 91 / 0.9
+    # TP, FP, TP: recall (1/3, 1/3, 2/3), precision (1, 1/2, 2/3), (0, 1) prepended. At recall r = k/100,
+    # from k = 11 (the devkit drops the 0.10 bin): k = 11..33 -> 1; k = 34..66 -> linear from (1/3, 1/2)
+    # to (2/3, 2/3), i.e. 1/2 + (r - 1/3) / 2; k >= 67 -> 0 (np.interp's right=0).
+    # sum(max(p - 0.1, 0)) = 23 * 0.9 + (33 * 0.4 + (16.5 - 11) / 2) = 36.65 over 90 points, / 0.9.
+    expected = 36.65 / 90 / 0.9
     assert average_precision_nuscenes(np.array([True, False, True]), 3) == pytest.approx(expected)
     m = detection_metrics(preds, truths, classes=[0])
     assert m.per_class_ap[0] == pytest.approx(expected)
@@ -133,7 +133,7 @@ def test_matching_spans_frames_in_global_score_order():
     # The frame-1 prediction has the highest score, so it comes first in the PR curve: TP, FP, TP.
     truths = [det([[0, 0], [50, 0]], [0, 0]), det([[0, 0]], [0])]
     preds = [det([[0, 0], [90, 0]], [0, 0], [0.5, 0.8]), det([[0, 0]], [0], [0.9])]
-    expected = 37.55 / 91 / 0.9  # as in the duplicate test: TP, FP, TP of three truths
+    expected = 36.65 / 90 / 0.9  # as in the duplicate test: TP, FP, TP of three truths
     assert detection_metrics(preds, truths, classes=[0]).mAP == pytest.approx(expected)
 
 
