@@ -49,13 +49,19 @@ Key = tuple[str, str, int]
 @dataclass(frozen=True)
 class ScenarioType:
     """params: name -> (low, high, default); road: road field -> (low, high) where the type's layout
-    needs narrower bounds than RoadSpec's (a cut-in queue needs a second lane)."""
+    needs narrower bounds than RoadSpec's (a cut-in queue needs a second lane); unused_road: the road
+    fields the builder never reads (its layout is fixed there), so a sweep over one is refused."""
 
     name: str
     builder: Callable[..., Scene]
     params: dict[str, tuple[float, float, float]]
     backend: str = "highway"
     road: dict[str, tuple[float, float]] = field(default_factory=dict)
+    unused_road: frozenset[str] = frozenset()
+
+
+# Junctions and ramps have a fixed geometry: no curve, arms and ramps of fixed lengths.
+FIXED_GEOMETRY = frozenset({"curve_radius", "length"})
 
 
 # --------------------------------------------------------------------------------------------
@@ -720,6 +726,7 @@ SCENARIO_TYPES: dict[str, ScenarioType] = {
             "HighwayCutIn",
             build_highway_cut_in,
             {"trigger_distance": (5.0, 60.0, 25.0), "speed_diff": (-8.0, 8.0, 0.0)},
+            unused_road=FIXED_GEOMETRY,
         ),
         ScenarioType(
             "HardBreakRoute",
@@ -770,16 +777,24 @@ SCENARIO_TYPES: dict[str, ScenarioType] = {
         ),
         # The exit starts 100 m before the route's end; the lane changes need more than 20 m before it.
         ScenarioType(
-            "SequentialLaneChange", build_sequential_lane_change, {}, road={"length": (125.0, 400.0)}
+            "SequentialLaneChange",
+            build_sequential_lane_change,
+            {},
+            road={"length": (125.0, 400.0)},
+            unused_road=frozenset({"curve_radius"}),  # a straight highway with its exit
         ),
         ScenarioType(
-            "NonSignalizedJunctionLeftTurn", build_junction_left_turn, {"oncoming_gap": (10.0, 200.0, 80.0)}
+            "NonSignalizedJunctionLeftTurn",
+            build_junction_left_turn,
+            {"oncoming_gap": (10.0, 200.0, 80.0)},
+            unused_road=FIXED_GEOMETRY,
         ),
         ScenarioType(
             "BlockedIntersection",
             build_blocked_intersection,
             {"blocker_offset": (-6.0, 15.0, 4.0), "wait_time": (1.0, 20.0, 4.0)},
             road={"lanes": (1, 1)},  # the route turns right from lane 0, the outermost only with one lane
+            unused_road=FIXED_GEOMETRY,
         ),
     ]
 }

@@ -13,7 +13,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from scenarios.behaviours import FollowPath, PathActor
-from scenarios.library import ScenarioType, _ego_at, _lane_path_points, _scene, scene_rng
+from scenarios.library import FIXED_GEOMETRY, ScenarioType, _ego_at, _lane_path_points, _scene, scene_rng
 from sim.backends.base import FlowSpec, PedestrianSpec, SignalPhase, SignalPlan, SpawnSpec, TrafficSpec
 from sim.roads import MapData, RoadLayout, four_way_junction
 from sim.route import build_route, lane_path
@@ -245,29 +245,46 @@ _FLOW_PARAMS = {
 }
 
 
+# Every signalised scene is the same four-way junction: fixed arms, no curve.
 SIGNALIZED_TYPES = [
-    ScenarioType("SignalizedJunctionLeftTurnEnterFlow", build_left_turn_enter_flow, _FLOW_PARAMS, "sumo"),
-    ScenarioType("SignalizedJunctionLeftTurn", build_left_turn, _FLOW_PARAMS, "sumo"),
+    ScenarioType(
+        "SignalizedJunctionLeftTurnEnterFlow",
+        build_left_turn_enter_flow,
+        _FLOW_PARAMS,
+        "sumo",
+        unused_road=FIXED_GEOMETRY,
+    ),
+    ScenarioType(
+        "SignalizedJunctionLeftTurn", build_left_turn, _FLOW_PARAMS, "sumo", unused_road=FIXED_GEOMETRY
+    ),
     # The route turns right from lane 0, which is the outermost lane only on a one-lane road.
     ScenarioType(
-        "SignalizedJunctionRightTurn", build_right_turn, _FLOW_PARAMS, "sumo", road={"lanes": (1, 1)}
+        "SignalizedJunctionRightTurn",
+        build_right_turn,
+        _FLOW_PARAMS,
+        "sumo",
+        road={"lanes": (1, 1)},
+        unused_road=FIXED_GEOMETRY,
     ),
     ScenarioType(
         "VanillaSignalizedTurnEncounterRedLight",
         build_red_light_turn,
         {"red_time": (6.0, 40.0, 14.0)},
         "sumo",
+        unused_road=FIXED_GEOMETRY,
     ),
     ScenarioType(
         "OppositeVehicleRunningRedLight",
         build_opposite_red_light,
         {"adversary_speed": (8.0, 25.0, 16.7), "sync_time": (1.0, 4.0, 2.2)},
         "sumo",
+        unused_road=FIXED_GEOMETRY,
     ),
     ScenarioType(
         "PedestrianCrossing",
         build_pedestrian_crossing,
         {"walk_speed": (0.6, 2.5, 1.3), "trigger_distance": (10.0, 60.0, 30.0)},
         "sumo",
+        unused_road=FIXED_GEOMETRY,
     ),
 ]

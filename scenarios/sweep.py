@@ -276,6 +276,8 @@ class SweepSpec(_Strict):
         for axis in axes:
             if axis.target.startswith("params."):
                 _check_param(axis, types)
+            if axis.target.startswith("road."):
+                _check_road_field(axis, types)
         base = info.data.get("base")
         for key in base.params if base is not None else ():
             for type_name in types:
@@ -376,6 +378,21 @@ def _check_param(axis: Axis, types: list[str]) -> None:
             shifted = f" (level + offset {axis.offset:g})" if axis.offset else ""
             raise ValueError(
                 f"{axis.name}: {key} = {outside[0]:g}{shifted} is outside {low:g}..{high:g} for {type_name}"
+            )
+
+
+def _check_road_field(axis: Axis, types: list[str]) -> None:
+    """A road field the type's builder never reads would give identical points."""
+    from scenarios.library import SCENARIO_TYPES
+
+    key = axis.target.partition(".")[2]
+    for type_name in types:
+        unused = SCENARIO_TYPES[type_name].unused_road
+        if key in unused:
+            used = ", ".join(f"road.{f}" for f in RoadSpec.model_fields if f not in unused)
+            raise ValueError(
+                f"{axis.name}: {type_name} does not use road.{key} (its layout is fixed there), so every "
+                f"point would be the same; it uses {used}"
             )
 
 

@@ -122,6 +122,18 @@ def test_random_sampling_is_seeded_and_in_range(tmp_path):
             HEADER + SPEED + "values = [3.0, 3.0000001]\n",
             "two points would share the route id 't.cut_speed-3'",
         ),
+        (
+            'name = "t"\ntype = "BlockedIntersection"\n'
+            + "[[axes]]\ntarget = 'road.curve_radius'\nvalues = [60, 200]\n",
+            "curve_radius: BlockedIntersection does not use road.curve_radius (its layout is fixed there), "
+            "so every point would be the same; it uses road.lanes, road.lane_width, road.speed_limit",
+        ),
+        (
+            HEADER
+            + "[[axes]]\ntarget = 'type'\nvalues = ['StaticCutIn', 'HighwayCutIn']\n"
+            + "[[axes]]\ntarget = 'road.length'\nvalues = [150, 250]\n",
+            "length: HighwayCutIn does not use road.length",
+        ),
     ],
 )
 def test_a_malformed_sweep_file_gets_a_named_one_line_error(tmp_path, text, fragment):

@@ -149,3 +149,21 @@ def test_single_scenario_file(tmp_path):
         spec.param("decel") == 8.0
         and spec.param("trigger_time") == SCENARIO_TYPES["HardBreakRoute"].params["trigger_time"][2]
     )
+
+
+def _fingerprint(scenario_type: str, road: dict) -> tuple:
+    backend = SCENARIO_TYPES[scenario_type].backend
+    spec = ScenarioSpec.model_validate(
+        {"route_id": "a", "type": scenario_type, "backend": backend, "road": road}
+    )
+    scene = build(spec)
+    return scene.route.waypoints.tobytes(), repr(scene.layout), repr(scene.traffic)
+
+
+@pytest.mark.parametrize("scenario_type", sorted(SCENARIO_TYPES))
+@pytest.mark.parametrize(("field", "value"), [("curve_radius", 60.0), ("length", 137.0)])
+def test_a_type_s_unused_road_fields_are_exactly_those_that_change_nothing(scenario_type, field, value):
+    """Declared unused: the scene is the same as with the type's default; otherwise route, layout or
+    traffic change."""
+    same = _fingerprint(scenario_type, {}) == _fingerprint(scenario_type, {field: value})
+    assert same == (field in SCENARIO_TYPES[scenario_type].unused_road)
