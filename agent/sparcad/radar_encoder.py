@@ -14,7 +14,6 @@ from __future__ import annotations
 import numpy as np
 import torch
 from torch import nn
-from torch.nn import functional as F
 
 from agent.sparcad.ops import Attention
 
@@ -94,22 +93,6 @@ def serialize(
     return perms
 
 
-def depthwise_conv_along_points(x: torch.Tensor, conv: nn.Conv1d) -> torch.Tensor:
-    """`conv` (depthwise, odd kernel, zero 'same' padding) along the points of x (B, P, C) -> (B, P, C).
-
-    As a chain of `addcmul` over the kernel's taps, bias first: the same bits as oneDNN's depthwise kernel
-    on this CPU (checked on random inputs of 1 to 800 points, with and without autograd, at one and two
-    threads) without the two transposes, at a third of its time for a step's few hundred points.
-    """
-    p, taps = x.shape[1], conv.kernel_size[0]
-    padded = F.pad(x, (0, 0, taps // 2, taps // 2))
-    weight = conv.weight[:, 0, :].t()
-    out = torch.addcmul(conv.bias, weight[0], padded[:, :p])
-    for tap in range(1, taps):
-        out = torch.addcmul(out, weight[tap], padded[:, tap : tap + p])
-    return out
-
-
 class SerializedAttentionBlock(nn.Module):
     """Positional encoding along the curve, then window self-attention and an MLP (pre-norm)."""
 
@@ -131,7 +114,7 @@ class SerializedAttentionBlock(nn.Module):
         rows = (perm + torch.arange(b, device=x.device)[:, None] * p).flatten()
         xs = x.reshape(b * p, c).index_select(0, rows).view(b, p, c)
         ms = mask.gather(1, perm)
-        xs = xs + self.cpe_norm(self.cpe_proj(depthwise_conv_along_points(xs, self.cpe_conv)))
+        xs = xs + self.cpe_norm(self.cpe_proj(self.cpe_conv(xs.transpose(1, 2)).transpose(1, 2)))
         pad = -p % self.window
         if pad:
             xs = torch.cat([xs, xs.new_zeros(b, pad, c)], dim=1)

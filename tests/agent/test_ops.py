@@ -25,9 +25,8 @@ from agent.sparcad.ops import (
     polyline_distance,
     project_points,
     segment_attention,
-    torch_threads,
 )
-from agent.sparcad.radar_encoder import depthwise_conv_along_points, hilbert_code, morton_code, serialize
+from agent.sparcad.radar_encoder import hilbert_code, morton_code, serialize
 
 
 def brute_force_radar_attention(op, feat, embed, radar_feat, radar_mask, distance):
@@ -223,18 +222,6 @@ def test_morton_code_interleaves_bits():
         9,
         7,
     ]
-
-
-@pytest.mark.parametrize("threads", [1, 2])
-def test_depthwise_conv_along_points_is_torchs_convolution_bit_for_bit(threads):
-    conv = torch.nn.Conv1d(16, 16, 5, padding=2, groups=16)
-    generator = torch.Generator().manual_seed(threads)
-    with torch_threads(threads):
-        for batch, points in [(1, 1), (1, 4), (2, 210), (3, 768)]:
-            x = torch.randn(batch, points, 16, generator=generator) * 7
-            x[:, points // 2 :] = 0  # padding points are zeros
-            want = conv(x.transpose(1, 2)).transpose(1, 2)
-            assert torch.equal(depthwise_conv_along_points(x, conv), want), (batch, points)
 
 
 @settings(max_examples=50, deadline=None)
