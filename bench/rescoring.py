@@ -14,8 +14,9 @@ rescoring (a run directory of `bench/results.py` or `bench/replicates.py`). Work
 
 `--calibrate PRECISION --out FILE` instead writes a copy of the checkpoint whose `score_threshold` is the
 lowest at which the motion agents kept are still PRECISION true on the held-out frames (centres within
-2 m of a labelled agent, matched greedily by score). SparseDrive's 0.3 was set for models trained for
-days; at this project's budget the thresholds this finds mostly lie between 0.2 and 0.27 (docs/training.md).
+2 m of a labelled agent, matched greedily by score). SparseDrive's threshold (0.5; the checkpoints take 0.3)
+was set for models trained for days; at this project's budget the thresholds this finds mostly lie
+between 0.2 and 0.27 (docs/training.md).
 """
 
 from __future__ import annotations

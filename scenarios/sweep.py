@@ -391,8 +391,8 @@ def _check_road_field(axis: Axis, types: list[str]) -> None:
         if key in unused:
             used = ", ".join(f"road.{f}" for f in RoadSpec.model_fields if f not in unused)
             raise ValueError(
-                f"{axis.name}: {type_name} does not use road.{key} (its layout is fixed there), so every "
-                f"point would be the same; it uses {used}"
+                f"{axis.name}: {type_name} does not use road.{key} (its layout is fixed there), so its "
+                f"points would all be the same; it uses {used}"
             )
 
 

@@ -34,7 +34,7 @@ def _spread_bits(bits: int) -> np.ndarray:
 
 
 # A lookup table makes a Morton code three gathers instead of 3 x GRID_BITS passes over the points (0.2 ms
-# against 11 us for a step's 210 points).
+# against 0.03 ms, its range check included, for a step's 210 points).
 _SPREAD = _spread_bits(GRID_BITS)
 
 
@@ -43,6 +43,8 @@ def morton_code(grid: np.ndarray, bits: int = GRID_BITS) -> np.ndarray:
     if not 0 < bits <= GRID_BITS:
         raise ValueError(f"bits must be 1 to {GRID_BITS}, got {bits}")
     grid = grid.astype(np.int64)
+    if grid.size and (grid.min() < 0 or grid.max() >= 1 << bits):
+        raise ValueError(f"voxel coordinates must lie in [0, {1 << bits}), got {grid.min()} to {grid.max()}")
     return _SPREAD[grid[..., 0]] | (_SPREAD[grid[..., 1]] << 1) | (_SPREAD[grid[..., 2]] << 2)
 
 

@@ -234,9 +234,13 @@ def test_morton_code_matches_bitwise_interleaving(cells):
     assert morton_code(grid).tolist() == want
 
 
-def test_morton_code_refuses_more_bits_than_its_table():
+def test_morton_code_refuses_more_bits_than_its_table_and_coordinates_outside_the_grid():
     with pytest.raises(ValueError, match="bits must be 1 to 10"):
         morton_code(np.zeros((1, 3), int), 11)
+    with pytest.raises(ValueError, match=r"must lie in \[0, 4\), got 0 to 4"):
+        morton_code(np.array([[4, 0, 0]]), 2)
+    with pytest.raises(ValueError, match=r"got -1 to 0"):
+        morton_code(np.array([[-1, 0, 0]]))
 
 
 @pytest.mark.parametrize("order", ["z", "z-trans", "hilbert", "hilbert-trans"])

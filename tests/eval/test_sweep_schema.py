@@ -126,7 +126,7 @@ def test_random_sampling_is_seeded_and_in_range(tmp_path):
             'name = "t"\ntype = "BlockedIntersection"\n'
             + "[[axes]]\ntarget = 'road.curve_radius'\nvalues = [60, 200]\n",
             "curve_radius: BlockedIntersection does not use road.curve_radius (its layout is fixed there), "
-            "so every point would be the same; it uses road.lanes, road.lane_width, road.speed_limit",
+            "so its points would all be the same; it uses road.lanes, road.lane_width, road.speed_limit",
         ),
         (
             HEADER
