@@ -10,8 +10,8 @@ not yet taken ground truth of its class in its frame if that is closer than the 
 `accumulate`), else it is a false positive. The PR curve is resampled at 101 recalls with `np.interp(...,
 right=0)` after the devkit's corner cases (no predictions: one point (0.01, 0); a first recall above 0: a
 point (0, first precision) prepended), and `calc_ap` keeps the points above recall 0.10 (from index
-`round(100 * min_recall) + 1`, 90 points: the devkit's "+1 to exclude the min recall bin"; its first release
-kept that bin) and returns mean(max(p - 0.1, 0)) / 0.9.
+`round(100 * min_recall) + 1`, 90 points: the devkit's "+1 to exclude the min recall bin"; an older
+version kept that bin) and returns mean(max(p - 0.1, 0)) / 0.9.
 Class AP is the mean over thresholds; mAP the mean over the classes with at least one ground truth (classes
 without one get NaN, as from the devkit's `accumulate`, and are skipped). AVE is simplified: the nan-mean
 velocity L2 error of the true positives matched at `tp_threshold` (the devkit averages the cumulative mean of
