@@ -13,15 +13,21 @@ BUILTIN = ("expert", "stop", "constant-velocity", "sparcad", "camera-only")
 
 
 class AgentError(ValueError):
-    """An agent that cannot be created: `option` ('agent' or 'checkpoint') is the setting at fault and
-    `detail` what is wrong with it; the message, `--option detail`, is one line."""
+    """An agent that cannot be created: `option` ('agent' or 'checkpoint') is the setting at fault,
+    `value` what it was given (None where `problem` names it) and `problem` what is wrong; the message,
+    `--option value: problem`, is one line."""
 
-    def __init__(self, option: str, detail: str) -> None:
-        super().__init__(option, detail)
-        self.option, self.detail = option, detail
+    def __init__(self, option: str, value: str | None, problem: str) -> None:
+        super().__init__(option, value, problem)
+        self.option, self.value, self.problem = option, value, problem
+
+    @property
+    def detail(self) -> str:
+        """What is wrong without the option: `value: problem`."""
+        return self.problem if self.value is None else f"{self.value}: {self.problem}"
 
     def __str__(self) -> str:
-        return f"--{self.option}{self.detail}"
+        return f"--{self.option}: {self.problem}" if self.value is None else f"--{self.option} {self.detail}"
 
 
 def checkpoint_sha256(name: str, checkpoint: str | None) -> str | None:
@@ -36,7 +42,7 @@ def checkpoint_sha256(name: str, checkpoint: str | None) -> str | None:
     try:
         return hashlib.sha256(Path(checkpoint).read_bytes()).hexdigest()
     except OSError as exc:
-        raise AgentError("checkpoint", f" {checkpoint}: cannot be read ({exc.strerror})") from None
+        raise AgentError("checkpoint", checkpoint, f"cannot be read ({exc.strerror})") from None
 
 
 def make_agent(name: str, checkpoint: str | None = None, threads: int | None = None) -> Agent:
@@ -66,29 +72,27 @@ def make_agent(name: str, checkpoint: str | None = None, threads: int | None = N
         try:
             return make_sparcad(name, checkpoint)
         except CheckpointError as exc:
-            raise AgentError("checkpoint", f": {exc}") from None
+            raise AgentError("checkpoint", None, str(exc)) from None
     if ":" in name:
         module_name, _, class_name = name.partition(":")
         if not module_name or not class_name:
-            raise AgentError("agent", f" {name}: give module:Class, both parts non-empty")
+            raise AgentError("agent", name, "give module:Class, both parts non-empty")
         try:
             module = importlib.import_module(module_name)
         except Exception as exc:  # a user's module may fail to import in any way
-            raise AgentError("agent", f" {name}: cannot import module {module_name!r} ({exc})") from None
+            raise AgentError("agent", name, f"cannot import module {module_name!r} ({exc})") from None
         cls = getattr(module, class_name, None)
         if not callable(cls):
-            raise AgentError("agent", f" {name}: module {module_name!r} has no class {class_name!r}")
+            raise AgentError("agent", name, f"module {module_name!r} has no class {class_name!r}")
         arguments = {"checkpoint": checkpoint} if checkpoint else {}
         try:
             inspect.signature(cls).bind(**arguments)
         except (TypeError, ValueError) as exc:
             taking = "with checkpoint=" if checkpoint else "without arguments"
-            raise AgentError("agent", f" {name}: {class_name} cannot be made {taking} ({exc})") from None
+            raise AgentError("agent", name, f"{class_name} cannot be made {taking} ({exc})") from None
         agent = cls(**arguments)
         missing = [m for m in ("reset", "act") if not callable(getattr(agent, m, None))]
         if missing:
-            raise AgentError(
-                "agent", f" {name}: {class_name} lacks {', '.join(missing)} of the Agent protocol"
-            )
+            raise AgentError("agent", name, f"{class_name} lacks {', '.join(missing)} of the Agent protocol")
         return agent
-    raise AgentError("agent", f" {name}: unknown agent; allowed: {', '.join(BUILTIN)} or module:Class")
+    raise AgentError("agent", name, f"unknown agent; allowed: {', '.join(BUILTIN)} or module:Class")

@@ -155,7 +155,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
         if given is not None:
             raise
         field = f"sweep {args.file}: field '{error.option}'"
-        raise UsageError(f"{field}: {error.detail.lstrip(': ')}") from None
+        raise UsageError(f"{field}: {error.detail}") from None
     executor = _executor(args)
     result = run_sweep(
         spec,

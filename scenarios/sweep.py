@@ -31,6 +31,7 @@ from __future__ import annotations
 import itertools
 import math
 import zlib
+from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal, get_args
@@ -313,7 +314,7 @@ class SweepSpec(_Strict):
             rng = np.random.default_rng(np.random.SeedSequence([self.seed, zlib.crc32(self.name.encode())]))
             combos = [tuple(_draw(axis, rng) for axis in self.axes) for _ in range(self.samples or 0)]
             ids = [self._route_id(k, combo) for k, combo in enumerate(combos)]
-        repeated = sorted({i for i in ids if ids.count(i) > 1})
+        repeated = sorted(i for i, n in Counter(ids).items() if n > 1)
         if repeated:
             raise ValueError(
                 f"axes: two points would share the route id {repeated[0]!r} (a repeated level, or levels"

@@ -7,7 +7,7 @@ import copy
 from sim.backends import make_backend
 from sim.backends.base import PlacedActor, TrafficBackend
 from sim.dynamics import BicycleParams, step_bicycle
-from sim.scene import Scene
+from sim.scene import Behaviour, Scene
 from sim.types import DT, EGO_LWH, ActorKind, Control, EgoState, WorldState
 
 
@@ -22,8 +22,7 @@ class Simulation:
         self.scene = scene
         self.backend = backend if backend is not None else make_backend(scene.backend)
         self.params = params
-        # Only copies run, so the scene's own behaviours stay as built.
-        self.behaviours = copy.deepcopy(scene.behaviours)
+        self.behaviours: tuple[Behaviour, ...] = ()  # the running copies, made by reset
         self._world: WorldState | None = None
 
     def reset(self) -> WorldState:
@@ -32,6 +31,7 @@ class Simulation:
         ego = scene.ego_start
         placed = [_ego_actor(ego)]
         world0 = self._assemble(0, ego, events=(), wrong_lane=False, scripted=())
+        # Only copies run, so the scene's own behaviours stay as built.
         self.behaviours = copy.deepcopy(scene.behaviours)
         scripted = []
         for behaviour in self.behaviours:

@@ -288,17 +288,14 @@ def load_anchors(path: str | Path) -> AnchorTables:
     naming the file, for a file that is not such tables."""
     try:
         with safe_open(str(path), framework="np") as f:
-            missing = [name for name in TABLES if name not in f.keys()]
-            if missing:
-                raise ValueError(
-                    f"anchor tables {path}: table '{missing[0]}' missing (needs {', '.join(TABLES)})"
-                )
+            stored = set(f.keys())
             source = (f.metadata() or {}).get("source", str(path))
-            arrays = {name: f.get_tensor(name).astype(np.float64) for name in TABLES}
-    except ValueError:
-        raise
+            arrays = {name: f.get_tensor(name).astype(np.float64) for name in TABLES if name in stored}
     except Exception as exc:  # OSError, or safetensors' own error type for a damaged file
         raise ValueError(f"anchor tables {path}: not a readable safetensors file ({exc})") from None
+    missing = [name for name in TABLES if name not in arrays]
+    if missing:
+        raise ValueError(f"anchor tables {path}: table '{missing[0]}' missing (needs {', '.join(TABLES)})")
     return AnchorTables(source=source, **arrays)
 
 
